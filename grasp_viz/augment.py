@@ -134,19 +134,21 @@ def jitter_colour(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.transform(x, np.hstack([contrast * colour, np.full((3, 1), (1 - contrast) * mean)]))
 
 
-def augment(image: np.ndarray, grasps, rng: np.random.Generator, scale=1.0, out_size=OUT_SIZE):
+def augment(image: np.ndarray, grasps, rng: np.random.Generator, scale=1.0, out_size=OUT_SIZE,
+            max_shift=MAX_SHIFT, max_angle=MAX_ANGLE):
     """One training sample: random crop transform, drop rule, colour jitter.
 
     Args:
         image: ``(H, W, 3)`` uint8.
         grasps: ``(N, 5)`` GTs in source pixels.
         scale: crop pixels per source pixel (1 for Cornell, 1/0.7 for the 224 crops).
+        max_shift / max_angle: the ranges of ``random_transform`` (the paper's by default).
     Returns:
         ``image (out, out, 3) uint8``, ``grasps (M, 5)`` in crop pixels and ``kept (N,)``
         bool, which of the input GTs survived the drop rule (in order).
     """
     grasps = _check(image, grasps)
-    matrix = random_transform(rng, image.shape[:2], out_size, scale)
+    matrix = random_transform(rng, image.shape[:2], out_size, scale, max_shift, max_angle)
     moved = warp_grasps(grasps, matrix)
     kept = in_window(moved, out_size)
     return jitter_colour(warp_image(image, matrix, out_size), rng), moved[kept], kept

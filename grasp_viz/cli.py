@@ -58,6 +58,15 @@ def cmd_cv(args: argparse.Namespace) -> None:
     print(report(cross_validate(cfg, args.only)))
 
 
+def cmd_tune(args: argparse.Namespace) -> None:
+    from grasp_viz.tune import report, tune
+
+    cfg = train_config(args)
+    if args.out is None:
+        cfg.out = Path("runs/tune")
+    print(report(tune(cfg, args.only)))
+
+
 def cmd_eval(args: argparse.Namespace) -> None:
     from grasp_viz.data import cornell_items
     from grasp_viz.detector import Detector
@@ -169,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--eval-every", type=int, help="iterations between validations")
         p.add_argument("--anchor-size", type=float)
         p.add_argument("--k", type=int, help="anchor angles per cell")
+        p.add_argument("--max-shift", type=float, help="augmentation: crop shift in px (paper: 50)")
+        p.add_argument("--max-angle", type=float, help="augmentation: rotation in degrees (paper: 15)")
+        p.add_argument("--train-seed", type=int, help="seed of training only (default: --seed): reruns on one split")
         p.add_argument("--threads", type=int)
         p.add_argument("--out", type=Path, help="output folder (default: runs/latest)")
         p.add_argument("--resume", type=Path, help="continue from a checkpoint's weights, optimiser and step")
@@ -181,6 +193,11 @@ def build_parser() -> argparse.ArgumentParser:
     train_options(p)
     p.add_argument("--only", type=int, nargs="+", help="run only these folds")
     p.set_defaults(run=cmd_cv)
+
+    p = sub.add_parser("tune", help="hyper-parameter attempts scored on validation parts, never a test fold")
+    train_options(p)
+    p.add_argument("--only", nargs="+", metavar="ATTEMPT", help="run only these attempts (and the baseline)")
+    p.set_defaults(run=cmd_tune)
 
     p = sub.add_parser("eval", help="score a checkpoint with the rectangle metric (Tables I and II)")
     split_options(p)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from grasp_viz.augment import OUT_SIZE, augment, center_crop
+from grasp_viz.augment import MAX_ANGLE, MAX_SHIFT, OUT_SIZE, augment, center_crop
 from grasp_viz.cornell import CornellDataset
 
 
@@ -44,9 +44,10 @@ class GraspDataset(torch.utils.data.Dataset):
     spent on the network than on worker processes).
     """
 
-    def __init__(self, items: list[Item], train: bool, seed: int = 0):
+    def __init__(self, items: list[Item], train: bool, seed: int = 0, max_shift=MAX_SHIFT, max_angle=MAX_ANGLE):
         self.items, self.train = items, train
         self.rng = np.random.default_rng(seed)
+        self.max_shift, self.max_angle = max_shift, max_angle
 
     def __len__(self) -> int:
         return len(self.items)
@@ -54,7 +55,8 @@ class GraspDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         item = self.items[i]
         if self.train:
-            image, grasps, _ = augment(item.image, item.grasps, self.rng, item.scale, OUT_SIZE)
+            image, grasps, _ = augment(item.image, item.grasps, self.rng, item.scale, OUT_SIZE,
+                                      self.max_shift, self.max_angle)
         else:
             image, grasps, _, _ = center_crop(item.image, item.grasps, item.scale, OUT_SIZE)
         return to_tensor(image), torch.from_numpy(grasps).float()

@@ -29,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 from grasp_viz.anchors import AnchorConfig, default_angles
+from grasp_viz.augment import MAX_ANGLE, MAX_SHIFT
 from grasp_viz.cornell import open_cornell
 from grasp_viz.crops import crop_items, open_crops
 from grasp_viz.data import GraspDataset, cornell_items, collate
@@ -61,6 +62,8 @@ class TrainConfig:
     pretrained: Path | None = Path(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS else None
     anchor_size: float = 54.0  # the paper's 54 x 54
     k: int = 6  # anchor angles per cell
+    max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
+    max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
     batch_size: int = 8
     optimizer: str = "adamw"  # or "sgd" (the paper's, momentum below); see the module docstring
@@ -71,7 +74,8 @@ class TrainConfig:
     gamma: float = 2e-4
     warmup: int = 50  # linear warm-up steps: SGD at full lr on fresh heads can diverge
     eval_every: int = 200
-    seed: int = 0
+    seed: int = 0  # of the folds and the validation part; of training too unless train_seed is set
+    train_seed: int | None = None  # initialisation, augmentation and batch order: reruns on the same split
     threads: int = 2
     out: Path = Path("runs/latest")
     resume: Path | None = None
@@ -126,7 +130,8 @@ def batches(dataset: GraspDataset, batch_size: int, seed: int):
 def train(cfg: TrainConfig) -> Path:
     """Train; returns the path of the best checkpoint (by validation top-1, else the last)."""
     torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
+    train_seed = cfg.seed if cfg.train_seed is None else cfg.train_seed
+    torch.manual_seed(train_seed)
     data = open_cornell(cfg.dataset)
     train_ids, val_ids, test_ids = split_ids(cfg, data.ids)
     store = LabelStore(cfg.labels, data) if cfg.labels is not None else None
@@ -178,7 +183,8 @@ def train(cfg: TrainConfig) -> Path:
         os.replace(path.with_suffix(".tmp"), path)  # a crash mid-save leaves the old file
         return path
 
-    stream = batches(GraspDataset(train_items, train=True, seed=cfg.seed), cfg.batch_size, cfg.seed)
+    dataset = GraspDataset(train_items, train=True, seed=train_seed, max_shift=cfg.max_shift, max_angle=cfg.max_angle)
+    stream = batches(dataset, cfg.batch_size, train_seed)
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, disable=not cfg.progress,
                desc="train", unit="it")
     model.train()

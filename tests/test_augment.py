@@ -239,6 +239,24 @@ def test_augment_uses_one_transform_for_image_and_gts():
     assert kept[0] and not kept[1:].any()  # the far corners leave any +-50 px crop
 
 
+def test_augment_without_shift_or_rotation_only_flips_about_the_centre():
+    image = np.zeros((480, 640, 3), np.uint8)
+    # (329.5, 239.5) is 10 px right of the image centre (319.5, 239.5), at a crop-centre row
+    grasps = np.array([[319.5, 239.5, 40, 20, 30.0], [329.5, 239.5, 40, 20, 30.0]])
+    rng = np.random.default_rng(3)
+    xs = set()
+    for _ in range(20):
+        _, moved, kept = augment(image, grasps, rng, max_shift=0.0, max_angle=0.0)
+        assert kept.all()
+        np.testing.assert_allclose(moved[0, :2], [159.5, 159.5], atol=1e-9)
+        np.testing.assert_allclose(moved[1, 1], 159.5, atol=1e-9)
+        np.testing.assert_allclose(np.abs(moved[:, 4]), 30.0, atol=1e-9)  # only flips change theta
+        xs.add(round(moved[1, 0], 6))
+    assert xs == {169.5, 149.5}  # kept side or mirrored, never shifted
+    _, moved, _ = augment(image, grasps, np.random.default_rng(3), max_shift=80.0, max_angle=30.0)
+    assert np.abs(moved[0, :2] - 159.5).max() > 1  # the default ranges move the centre
+
+
 def test_empty_and_bad_inputs():
     image = np.zeros((480, 640, 3), np.uint8)
     out, grasps, kept = augment(image, np.zeros((0, 5)), np.random.default_rng(0))

@@ -53,3 +53,16 @@ def test_a_few_steps_write_a_checkpoint_that_resumes(tmp_path):
     train(cfg)
     resumed = torch.load(tmp_path / "last.pt", weights_only=True)
     assert resumed["step"] == 3 and [h["step"] for h in resumed["history"]] == [1, 2, 3]
+
+
+def test_train_seed_changes_training_but_not_the_split(tmp_path):
+    def run(out, **changes):
+        cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path / out,
+                          progress=False, val_fraction=0.2, fold=0, **changes)
+        train(cfg)
+        return torch.load(tmp_path / out / "last.pt", weights_only=True)
+
+    a, b, c = run("a"), run("b"), run("c", train_seed=1)
+    assert a["ids"] == b["ids"] == c["ids"]  # folds and validation part come from --seed only
+    assert a["history"][0]["loss"] == b["history"][0]["loss"]  # reproducible
+    assert a["history"][0]["loss"] != c["history"][0]["loss"]  # another init and batch

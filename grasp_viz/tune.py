@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 
@@ -32,14 +32,14 @@ from grasp_viz.train import TrainConfig, split_ids, train
 # What the paper and its references suggest trying (issue 4): the co-author's configs use
 # 48 px anchors; k = 4 is the paper's Table III alternative; the rest vary the recipe.
 ATTEMPTS = {
-    "baseline": {},
-    "baseline, seed 1": {"train_seed": 1},
-    "anchor 48 px": {"anchor_size": 48.0},
-    "k = 4 anchors": {"k": 4},
-    "lr 1e-3": {"lr": 1e-3},
-    "weaker augmentation (±25 px, ±5°)": {"max_shift": 25.0, "max_angle": 5.0},
-    "stronger augmentation (±80 px, ±30°)": {"max_shift": 80.0, "max_angle": 30.0},
-    "2x iterations": {"iterations": None},  # filled in from the base config
+    "baseline": lambda c: c,
+    "baseline, seed 1": lambda c: replace(c, train_seed=1),
+    "anchor 48 px": lambda c: replace(c, anchor_size=48.0),
+    "lr 1e-3": lambda c: replace(c, lr=1e-3),
+    "2x iterations": lambda c: replace(c, iterations=2 * c.iterations, eval_every=2 * c.iterations),
+    "k = 4 anchors": lambda c: replace(c, k=4),
+    "stronger augmentation (±80 px, ±30°)": lambda c: replace(c, max_shift=80.0, max_angle=30.0),
+    "weaker augmentation (±25 px, ±5°)": lambda c: replace(c, max_shift=25.0, max_angle=5.0),
 }
 FOLDS = (0, 1)  # outer folds whose training sides give the validation parts
 VAL_FRACTION = 0.25
@@ -61,25 +61,20 @@ def tune(base: TrainConfig, only: list[str] | None = None, folds=FOLDS) -> dict:
     summary = {"base": {"iterations": base.iterations, "crops": base.crops is not None, "split": base.split},
                "attempts": {}}
     for name in names:
-        changes = dict(ATTEMPTS[name])
-        if "iterations" in changes:
-            changes["iterations"] = 2 * base.iterations
-            changes["eval_every"] = 2 * base.iterations
-        per_fold = []
+        per_fold, changes = [], None
         for fold in folds:
-            out = base.out / _slug(name) / f"fold{fold}"
-            cfg = replace(base, **changes, fold=fold, out=out)
+            cfg = ATTEMPTS[name](replace(base, fold=fold, out=base.out / _slug(name) / f"fold{fold}"))
+            changes = {f.name: getattr(cfg, f.name) for f in fields(cfg)
+                       if f.name not in ("fold", "out") and getattr(cfg, f.name) != getattr(base, f.name)}
             per_fold.append(_run(cfg, data, name == "baseline"))
-        summary["attempts"][name] = {"changes": changes,
-                                     "per_fold": per_fold,
+        summary["attempts"][name] = {"changes": changes, "per_fold": per_fold,
                                      "mean": float(np.mean([r["top1"] for r in per_fold]))}
         if name == "baseline":
             summary["attempts"]["test-time full image"] = {
                 "changes": {"full_image": True}, "per_fold": [dict(r, top1=r["top1_full_image"]) for r in per_fold],
                 "mean": float(np.mean([r["top1_full_image"] for r in per_fold]))}
         print(f"{name}: val top-1 {_percent(summary['attempts'][name])}", flush=True)
-    base.out.mkdir(parents=True, exist_ok=True)
-    (base.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        (base.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")  # after each: readable midway
     return summary
 
 

@@ -20,7 +20,7 @@ def base(tmp_path):
 def test_attempts_score_validation_parts_only_and_resume(tmp_path, monkeypatch):
     summary = tune(base(tmp_path), only=["k = 4 anchors", "2x iterations"], folds=(0, 1))
     attempts = summary["attempts"]
-    assert list(attempts) == ["baseline", "test-time full image", "k = 4 anchors", "2x iterations"]
+    assert list(attempts) == ["baseline", "test-time full image", "2x iterations", "k = 4 anchors"]
     folds = image_folds(IDS, 5, 0)
     for attempt in attempts.values():
         assert [r["fold"] for r in attempt["per_fold"]] == [0, 1]
@@ -32,7 +32,9 @@ def test_attempts_score_validation_parts_only_and_resume(tmp_path, monkeypatch):
     assert attempts["k = 4 anchors"]["per_fold"][0]["val_ids"] == attempts["baseline"]["per_fold"][0]["val_ids"]
     k4 = torch.load(tmp_path / "k-4-anchors" / "fold0" / "last.pt", weights_only=True)
     longer = torch.load(tmp_path / "2x-iterations" / "fold1" / "last.pt", weights_only=True)
-    assert len(k4["anchors"]["angles"]) == 4 and longer["step"] == 4 and attempts["2x iterations"]["changes"]["iterations"] == 4
+    assert len(k4["anchors"]["angles"]) == 4 and attempts["k = 4 anchors"]["changes"] == {"k": 4}
+    assert longer["step"] == 4 and attempts["2x iterations"]["changes"] == {"iterations": 4, "eval_every": 4}
+    assert attempts["baseline"]["changes"] == {}
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
     assert "k = 4 anchors" in report(summary) and "points)" in report(summary)
 

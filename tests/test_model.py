@@ -1,0 +1,59 @@
+"""The embedded detector in model/: what serve, eval and predict load when given nothing."""
+
+import json
+import re
+
+import pytest
+
+from grasp_viz.cli import main
+from grasp_viz.cornell import open_cornell
+from grasp_viz.data import cornell_items
+from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
+from grasp_viz.evaluate import evaluate_items
+from grasp_viz.paths import DEMO_ROOT, MODEL_DIR
+
+CARD = (MODEL_DIR / "README.md").read_text()
+
+
+def card_accuracy(row: str) -> float:
+    """The top-1 % that the model card's results table gives for ``row``."""
+    match = re.search(rf"^\| {re.escape(row)} \|.*\| ([0-9.]+) % \|$", CARD, re.MULTILINE)
+    assert match, f"model/README.md has no results row {row!r}"
+    return float(match.group(1))
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return Detector.load()
+
+
+def test_the_shipped_checkpoint_is_the_papers_head_on_mobilenet_and_small(shipped):
+    assert DEFAULT_CHECKPOINT.stat().st_size < 30e6  # "tens of MB at most"
+    assert shipped.meta["model"]["backbone"] == "mobilenet_v2"
+    assert shipped.anchors.size == 54.0 and shipped.anchors.angles == (75.0, 45.0, 15.0, -15.0, -45.0, -75.0)
+    assert "optimizer" not in shipped.meta  # inference weights only
+
+
+def test_the_cards_demo_accuracy_is_what_the_shipped_model_scores(shipped):
+    dataset = open_cornell(DEMO_ROOT)
+    result = evaluate_items(shipped, cornell_items(dataset, dataset.ids))
+    assert 100 * result.accuracy == pytest.approx(card_accuracy("demo set"), abs=0.05)
+    assert result.accuracy >= 0.8  # the out-of-the-box tool shows sensible grasps
+
+
+def test_the_cards_cornell_accuracy_is_what_the_shipped_model_scores(shipped, cornell_root):
+    dataset = open_cornell(cornell_root)
+    result = evaluate_items(shipped, cornell_items(dataset, dataset.ids))
+    assert len(dataset.ids) == 100
+    assert 100 * result.accuracy == pytest.approx(card_accuracy("Cornell folder 01"), abs=0.05)
+
+
+def test_predict_on_a_cornell_folder_needs_no_other_argument(cornell_root, tmp_path, capsys):
+    assert main(["predict", str(cornell_root / "01")]) == 0
+    images = json.loads(capsys.readouterr().out)["images"]
+    assert len(images) == 100 and images[0]["image"] == "pcd0100r.png"
+    for image in images:
+        scores = [g["score"] for g in image["grasps"]]
+        assert len(scores) == 10 and scores == sorted(scores, reverse=True)  # --top 10, best first
+        x, y = image["grasps"][0]["x"], image["grasps"][0]["y"]
+        assert 160 <= x <= 480 and 80 <= y <= 400  # the top-1 lies in the centre crop it was found in

@@ -22,31 +22,45 @@ from grasp_viz.train import TrainConfig, split_ids, train
 
 
 def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
-    """Train and score each fold (all of them by default); writes ``cfg.out/summary.json``."""
+    """Train and score each fold (all of them by default); writes ``cfg.out/summary.json``.
+
+    Each fold is scored twice: with the checkpoint kept by validation (``best.pt``, the
+    summary's top level) and with the last step's weights (``summary["last_step"]``), so the
+    effect of model selection on a small validation part is measured, not assumed.
+    """
     data = open_cornell(cfg.dataset)
-    results = []
+    kept, last = [], []
     for fold in folds if folds is not None else range(cfg.folds):
         fold_cfg = replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
         checkpoint = train(fold_cfg)
-        test_ids = split_ids(fold_cfg, data.ids)[2]
-        result = evaluate_items(Detector.load(checkpoint), cornell_items(data, test_ids)).to_json()
-        result["fold"] = fold
-        results.append(result)
-        print(f"fold {fold}: {len(test_ids)} test images, top-1 {100 * result['accuracy']:.1f} %", flush=True)
-    summary = {"split": cfg.split, "folds": [r["fold"] for r in results], "per_fold": results}
-    for table in ("table_i_jaccard_at_30deg", "table_ii_angle_at_25pct"):
-        summary[table] = {key: {"mean": float(np.mean([r[table][key] for r in results])),
-                                "std": float(np.std([r[table][key] for r in results]))}
-                          for key in results[0][table]}
+        test_items = cornell_items(data, split_ids(fold_cfg, data.ids)[2])
+        for results, path in ((kept, checkpoint), (last, fold_cfg.out / "last.pt")):
+            results.append({**evaluate_items(Detector.load(path), test_items).to_json(), "fold": fold})
+        print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * kept[-1]['accuracy']:.1f} % "
+              f"(last step: {100 * last[-1]['accuracy']:.1f} %)", flush=True)
+    summary = {"split": cfg.split, **_summarise(kept), "last_step": _summarise(last)}
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
 
-def report(summary: dict) -> str:
-    def row(table):
-        return "  ".join(f"{k}: {100 * v['mean']:.1f} ± {100 * v['std']:.1f}" for k, v in summary[table].items())
+def _summarise(results: list[dict]) -> dict:
+    """The folds' results and, per metric threshold, their mean and standard deviation."""
+    summary = {"folds": [r["fold"] for r in results], "per_fold": results}
+    for table in ("table_i_jaccard_at_30deg", "table_ii_angle_at_25pct"):
+        summary[table] = {key: {"mean": float(np.mean([r[table][key] for r in results])),
+                                "std": float(np.std([r[table][key] for r in results]))}
+                          for key in results[0][table]}
+    return summary
 
-    return "\n".join([f"{summary['split']}-wise, folds {summary['folds']}",
-                      f"Table I  (angle < 30 deg), Jaccard >  {row('table_i_jaccard_at_30deg')}",
-                      f"Table II (Jaccard > 25 %), angle <    {row('table_ii_angle_at_25pct')}"])
+
+def report(summary: dict) -> str:
+    def row(part, table):
+        return "  ".join(f"{k}: {100 * v['mean']:.1f} ± {100 * v['std']:.1f}" for k, v in part[table].items())
+
+    lines = [f"{summary['split']}-wise, folds {summary['folds']}"]
+    for title, part in (("kept by validation", summary), ("last step", summary["last_step"])):
+        lines += [f"{title}:",
+                  f"  Table I  (angle < 30 deg), Jaccard >  {row(part, 'table_i_jaccard_at_30deg')}",
+                  f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}"]
+    return "\n".join(lines)

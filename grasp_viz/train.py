@@ -128,7 +128,8 @@ def batches(dataset: GraspDataset, batch_size: int, seed: int):
 
 
 def train(cfg: TrainConfig) -> Path:
-    """Train; returns the path of the best checkpoint (by validation top-1, else the last)."""
+    """Train; returns the path of the best checkpoint (by validation top-1, the later on ties;
+    without a validation part, the last)."""
     torch.set_num_threads(cfg.threads)
     train_seed = cfg.seed if cfg.train_seed is None else cfg.train_seed
     torch.manual_seed(train_seed)
@@ -204,7 +205,11 @@ def train(cfg: TrainConfig) -> Path:
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations:
             record["val"] = validate(model, anchors, val_items)
             record["images_per_s"] = cfg.batch_size * cfg.eval_every / (time.perf_counter() - tic)
-            if val_items and (best is None or record["val"] > best["val"]):
+            # Ties go to the later step: a top-1 over a few images moves in steps of 1/n, so a
+            # tie says nothing, while the later weights have trained longer. (Keeping the first,
+            # as before, kept step-100 models of 300-step cross-validation runs: 63.0 % against
+            # 76.0 % for their last steps, image-wise; model/README.md.)
+            if val_items and (best is None or record["val"] >= best["val"]):
                 best = {"step": step + 1, "val": record["val"]}
                 save("best.pt", step + 1, {"val_top1": record["val"]}, resumable=False)
             bar.write(f"step {step + 1}: loss {record['loss']:.3f}  val top-1 {record['val']:.3f}"

@@ -18,4 +18,8 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
     assert sum(r["images"] for r in summary["per_fold"]) == len({i["id"] for r in summary["per_fold"]
                                                                   for i in r["per_image"]})
     assert json.loads((tmp_path / "summary.json").read_text())["split"] == "object"
-    assert "Table II" in report(summary)
+    assert "Table II" in report(summary) and "last step:" in report(summary)
+    # without a validation part the kept checkpoint is the last step: both scorings agree
+    last = summary["last_step"]
+    assert last["folds"] == [0, 3] and [r["per_image"] for r in last["per_fold"]] == [
+        r["per_image"] for r in summary["per_fold"]]

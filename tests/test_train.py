@@ -66,3 +66,13 @@ def test_train_seed_changes_training_but_not_the_split(tmp_path):
     assert a["ids"] == b["ids"] == c["ids"]  # folds and validation part come from --seed only
     assert a["history"][0]["loss"] == b["history"][0]["loss"]  # reproducible
     assert a["history"][0]["loss"] != c["history"][0]["loss"]  # another init and batch
+
+
+def test_a_validation_tie_keeps_the_later_step(tmp_path):
+    # untrained heads score 0 on every validation: each evaluation ties with the one before
+    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
+                      progress=False, val_fraction=0.1)
+    best = train(cfg)
+    vals = [h["val"] for h in torch.load(tmp_path / "last.pt", weights_only=True)["history"]]
+    assert vals == [0.0, 0.0, 0.0]
+    assert torch.load(best, weights_only=True)["step"] == 3

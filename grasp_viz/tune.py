@@ -9,10 +9,10 @@ its *last* step: no checkpoint is picked by the score it is compared with, and n
 fold's image is scored. The base recipe is run in the same call, so every attempt has a
 baseline measured on the same machine, splits and budget.
 
-Two attempts need no training of their own: ``baseline, seed 1`` retrains the base recipe
+Two rows are yardsticks rather than recipes: ``baseline, seed 1`` retrains the base recipe
 with another training seed (initialisation, augmentation, batch order) on the same split,
-the yardstick for run-to-run noise; the test-time ``full image`` variant scores the
-baseline's models on the whole 640x480 image instead of the centre 320 crop.
+which shows how far a rerun alone moves the score; ``test-time full image`` trains nothing
+and scores the baseline's models on the whole 640x480 image instead of the centre 320 crop.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.train import TrainConfig, split_ids, train
 
-# What the paper and its references suggest trying (issue 4): the co-author's configs use
-# 48 px anchors; k = 4 is the paper's Table III alternative; the rest vary the recipe.
+# What the paper and its code suggest trying: the co-author's configs use 48 px anchors, and
+# their later ones k = 4 (docs/fcgn-reference.md, Sec. 2); the rest vary the recipe of Sec. V-A.
 ATTEMPTS = {
     "baseline": lambda c: c,
     "baseline, seed 1": lambda c: replace(c, train_seed=1),

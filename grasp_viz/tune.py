@@ -50,7 +50,7 @@ def tune(base: TrainConfig, only: list[str] | None = None, folds=FOLDS) -> dict:
 
     Returns ``{"attempts": {name: {"changes", "per_fold": [{"fold", "val_ids", "top1"}], "mean"}}}``,
     top-1 as fractions. A fold already run (its ``result.json`` exists) is read, not retrained,
-    so an interrupted call resumes where it stopped.
+    so an interrupted call resumes where it stopped; give a new ``out`` for a new base recipe.
     """
     unknown = set(only or ()) - set(ATTEMPTS)
     if unknown:

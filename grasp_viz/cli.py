@@ -115,7 +115,11 @@ def cmd_predict(args: argparse.Namespace) -> None:
             {"x": g[0], "y": g[1], "w": g[2], "h": g[3], "theta": g[4], "score": float(s), "corners": c.tolist()}
             for g, s, c in zip(grasps.tolist(), prediction.scores[order], grasps_to_corners(grasps))
         ]})
-    text = json.dumps({"images": images}, indent=1)
+    try:  # allow_nan=False: a NaN or inf would be written as invalid JSON
+        text = json.dumps({"images": images}, indent=1, allow_nan=False)
+    except ValueError as error:
+        raise ValueError(f"{detector.meta['path']}: its predictions are not finite (NaN/inf); "
+                         "no JSON written") from error
     if args.output:
         Path(args.output).write_text(text + "\n")
     else:
@@ -184,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--threads", type=int)
         p.add_argument("--out", type=Path, help="output folder (default: runs/latest)")
         p.add_argument("--resume", type=Path, help="continue from a checkpoint's weights, optimiser and step")
+        p.add_argument("--no-progress", dest="progress", action="store_false",
+                       help="no progress bar: stderr then carries only warnings and errors (for logs, child processes)")
 
     p = sub.add_parser("train", help="train FCGN on a Cornell-format dataset (CPU)")
     train_options(p)
@@ -235,12 +241,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def describe(error: OSError) -> str:
+    """``"<path>: <why>"`` when the error names its file (as ``open`` does), else its text."""
+    return f"{error.filename}: {error.strerror}" if error.filename and error.strerror else str(error)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.run(args)
-    except (CornellFormatError, FileNotFoundError, ValueError) as error:
+    except (CornellFormatError, ValueError) as error:
         print(f"grasp-viz {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a file that cannot be read or written: not found, denied, a folder, disk full
+        print(f"grasp-viz {args.command}: error: {describe(error)}", file=sys.stderr)
         return 2
     return 0
 

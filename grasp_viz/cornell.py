@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -170,14 +171,19 @@ def _coordinate(path: Path, number: int, token: str) -> float:
     return value
 
 
+def within_margin(points: np.ndarray, image_size) -> np.ndarray:
+    """``(..., 2)`` points -> ``(...,)`` bool: inside the ``OUTSIDE_MARGIN`` band around a
+    ``(W, H)`` image (the label store checks its grasps with this too)."""
+    size = np.asarray(image_size, float)
+    return ((points >= -OUTSIDE_MARGIN * size) & (points <= (1 + OUTSIDE_MARGIN) * size)).all(axis=-1)
+
+
 def _check_inside(path: Path, corners: np.ndarray, numbers: list[int], image_size) -> None:
     """Raise at the first of the ``(4, 2)`` corners beyond ``OUTSIDE_MARGIN`` of the image."""
-    width, height = image_size
-    for (x, y), number in zip(corners, numbers):
-        if not (-OUTSIDE_MARGIN * width <= x <= (1 + OUTSIDE_MARGIN) * width
-                and -OUTSIDE_MARGIN * height <= y <= (1 + OUTSIDE_MARGIN) * height):
+    for (x, y), number, inside in zip(corners, numbers, within_margin(corners, image_size)):
+        if not inside:
             raise CornellFormatError(
-                path, number, f"corner ({x:g}, {y:g}) is far outside the {width}x{height} image")
+                path, number, f"corner ({x:g}, {y:g}) is far outside the {image_size[0]}x{image_size[1]} image")
 
 
 def write_rectangles(path, grasps) -> None:
@@ -315,10 +321,32 @@ def _read_sample(id: str, image_path: Path, decode: bool) -> tuple[Sample, _Labe
     return sample, pos, neg
 
 
+_NOT_REGULAR = {stat.S_IFIFO: "a named pipe", stat.S_IFDIR: "a folder", stat.S_IFSOCK: "a socket",
+                stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device"}
+
+
+def check_regular_file(path) -> Path:
+    """``path`` if it is a regular file (links followed), else ``CornellFormatError``.
+
+    Checked by type, before any ``open``: opening a named pipe blocks until something
+    writes to it, and a device may never end.
+    """
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as error:
+        raise CornellFormatError(path, None, f"cannot read it: {error.strerror}") from None
+    if not stat.S_ISREG(mode):
+        kind = _NOT_REGULAR.get(stat.S_IFMT(mode), "a special file")
+        raise CornellFormatError(path, None, f"not a regular file ({kind})")
+    return path
+
+
 # PIL reports a corrupt file through many exception types (UnidentifiedImageError,
 # OSError, SyntaxError, ValueError, zlib.error, ...); any of them means "cannot decode".
 def _header_size(path: Path) -> tuple[int, int]:
     """``(W, H)`` from the image header, without decoding the pixels."""
+    check_regular_file(path)
     try:
         with Image.open(path) as image:
             return image.size
@@ -328,6 +356,7 @@ def _header_size(path: Path) -> tuple[int, int]:
 
 def load_image(path) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB pixels of an image file."""
+    check_regular_file(path)
     try:
         with Image.open(path) as image:
             return np.array(image.convert("RGB"), dtype=np.uint8)  # a copy the caller owns
@@ -340,11 +369,13 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 def list_images(path) -> list[Path]:
     """The images a path names: a file itself; a Cornell root's ``*r.png`` (there and one
-    folder down); otherwise the image files in the folder."""
+    folder down); otherwise the image files in the folder. Each is a regular file (checked
+    now, so that a named pipe is an error up front, not a blocked read later)."""
     path = Path(path)
-    if path.is_file():
-        return [path]
-    if not path.is_dir():
+    if not path.exists():
         raise FileNotFoundError(f"no such file or folder: {path}")
+    if not path.is_dir():
+        return [check_regular_file(path)]
     cornell = sorted(path.glob("*" + IMAGE_SUFFIX)) + sorted(path.glob("*/*" + IMAGE_SUFFIX))
-    return cornell or sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images = cornell or sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    return [check_regular_file(p) for p in images]

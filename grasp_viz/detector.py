@@ -11,7 +11,7 @@ There is no NMS for Cornell's top-1 protocol.
 
 from __future__ import annotations
 
-import pickle
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,12 +22,16 @@ from grasp_viz import __version__
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.augment import OUT_SIZE, center_transform, invert, warp_grasps, warp_image
 from grasp_viz.coder import decode
+from grasp_viz.cornell import check_regular_file
 from grasp_viz.data import to_tensor
 from grasp_viz.geometry import grasps_to_corners
 from grasp_viz.network import FCGN
 from grasp_viz.paths import MODEL_DIR
 
 DEFAULT_CHECKPOINT = MODEL_DIR / "fcgn_mobilenet_v2.pt"
+# torch warns about a pickle protocol it may not support, then read_checkpoint says in one
+# line whether the file loads: the warning would only be a second, confusing line.
+warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
 
 
 def decode_outputs(outputs: dict, config: AnchorConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -78,15 +82,13 @@ class Detector:
     def load(cls, path: str | Path | None = None) -> "Detector":
         """Load a checkpoint written by ``grasp-viz train`` (default: the shipped model)."""
         path = Path(path) if path is not None else DEFAULT_CHECKPOINT
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint not found: {path}")
+        checkpoint = read_checkpoint(path)
         try:
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
             anchors = AnchorConfig(**{**checkpoint["anchors"], "angles": tuple(checkpoint["anchors"]["angles"])})
             model = FCGN(checkpoint["model"]["backbone"], k=anchors.k)
-            model.load_state_dict(checkpoint["state_dict"])
-        except (KeyError, TypeError, RuntimeError, pickle.UnpicklingError) as error:
-            raise ValueError(f"{path} is not a grasp-viz checkpoint: {error}") from error
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{path} is not a grasp-viz checkpoint: bad model or anchors ({error})") from error
+        load_weights(model, checkpoint, path)
         model.eval()
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer")}
         meta["path"] = str(path)
@@ -127,3 +129,75 @@ def checkpoint_dict(model: FCGN, anchors: AnchorConfig, **extra) -> dict:
         "state_dict": model.state_dict(),
         **extra,
     }
+
+
+CHECKPOINT_KEYS = ("version", "model", "anchors", "state_dict")  # what checkpoint_dict writes
+RESUME_KEYS = ("optimizer", "step")  # what train adds to last.pt
+
+
+def read_checkpoint(path, resumable: bool = False) -> dict:
+    """The dict of a grasp-viz checkpoint file, checked: its keys (with ``resumable``, also
+    the optimiser state and step) and that every weight is finite.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: anything else, naming the file (one line).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    check_regular_file(path)  # a named pipe would block torch.load
+
+    def refuse(why: str) -> ValueError:
+        return ValueError(f"{path} is not a grasp-viz checkpoint: {why}")
+
+    if path.stat().st_size == 0:
+        raise refuse("the file is empty")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    # A damaged or foreign file surfaces as EOFError, RuntimeError (zip), UnpicklingError
+    # (weights_only), KeyError, ... each with paragraphs of advice: keep the first sentence.
+    except Exception as error:
+        first = str(error).strip().split("\n")[0].split(". ")[0]
+        raise refuse(f"cannot load it ({type(error).__name__}{': ' + first if first else ''})") from error
+    if not isinstance(checkpoint, dict):
+        raise refuse(f"it holds a {type(checkpoint).__name__}, not a dict")
+    missing = [key for key in CHECKPOINT_KEYS if key not in checkpoint]
+    if missing:
+        plain = checkpoint and all(isinstance(value, torch.Tensor) for value in checkpoint.values())
+        raise refuse(f"no {', '.join(missing)}" + ("; it is a plain state dict (ImageNet weights go to --pretrained)"
+                                                   if plain else ""))
+    missing = [key for key in RESUME_KEYS if resumable and key not in checkpoint]
+    if missing:
+        raise ValueError(f"{path} is not a grasp-viz checkpoint to resume: no {', '.join(missing)} "
+                         "(a run's last.pt resumes, its best.pt does not)")
+    if not isinstance(checkpoint["model"], dict) or not {"backbone", "k"} <= checkpoint["model"].keys():
+        raise refuse("its model is not a dict of backbone and k")
+    state = checkpoint["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(value, torch.Tensor) for value in state.values()):
+        raise refuse("its state_dict is not a dict of tensors")
+    bad = nonfinite(state)
+    if bad:
+        raise ValueError(f"{path} has non-finite (NaN/inf) weights: {', '.join(bad[:3])}"
+                         + (f" and {len(bad) - 3} more" if len(bad) > 3 else ""))
+    return checkpoint
+
+
+def nonfinite(state_dict: dict) -> list[str]:
+    """Names of the floating tensors of ``state_dict`` that hold a NaN or an inf."""
+    return [name for name, value in state_dict.items()
+            if value.is_floating_point() and not torch.isfinite(value).all()]
+
+
+def load_weights(model: FCGN, checkpoint: dict, path) -> None:
+    """Load a ``read_checkpoint`` dict's weights into ``model``; a checkpoint of another
+    backbone or number of angles is a ValueError naming the file, not pages of keys."""
+    try:
+        model.load_state_dict(checkpoint["state_dict"])
+    except RuntimeError as error:
+        saved = checkpoint["model"]
+        if (saved["backbone"], saved["k"]) != (model.backbone_name, model.k):
+            raise ValueError(f"{path} holds a {saved['backbone']} FCGN with k={saved['k']}; this run builds "
+                             f"{model.backbone_name} with k={model.k} (--backbone, --k)") from error
+        raise ValueError(f"{path} is not a grasp-viz checkpoint: its weights do not fit a {model.backbone_name} "
+                         f"FCGN with k={model.k}") from error

@@ -1,8 +1,8 @@
 """The browser tool's shared data state: the images, the detector and its cached results.
 
 Every tab sees the same ``Session``; what a tab looks at lives in ``view.View``. Inference
-runs once per image and model version (``Session.scored``), under one lock, so that two tabs
-or the background scorer never run the network twice on one image.
+runs once per image and model (``Session.scored``), under one lock, so that two tabs or the
+background scorer never run the network twice on one image.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from grasp_viz.augment import warp_grasps
 from grasp_viz.cornell import CornellFormatError, list_images, load_image, open_cornell
 from grasp_viz.detector import Detector, Prediction, input_transform
 from grasp_viz.geometry import angle_difference, jaccard
-from grasp_viz.labels import LabelStore
+from grasp_viz.labels import Label, LabelStore
 from grasp_viz.matching import assign, match
 
 @dataclass(frozen=True)
@@ -75,31 +75,45 @@ def score(detector: Detector, prediction: Prediction, image_size, gts: np.ndarra
 
 class Session:
     """Images, labels (with their corrections), the current detector and the caches: one
-    inference per image and model version, one ``Scored`` per image, model and label revision."""
+    inference per image and model, one ``Scored`` per image, model and label revision.
+
+    Models are known by name ("shipped", "v1 (retrained)"): switching back to a model finds
+    its results still cached. An image that cannot be decoded is remembered in ``failed``
+    and skipped by the scorer; the rest keeps working."""
 
     def __init__(self, entries: list[Entry], detector: Detector, full_image: bool = False,
-                 labels: LabelStore | None = None):
+                 labels: LabelStore | None = None, model: str = "shipped"):
         if not entries:
             raise ValueError("nothing to show: no images")
         self.entries = entries
         self.index_of = {e.id: i for i, e in enumerate(entries)}
         self.detector = detector
+        self.model = model  # the name of the current model, keys the caches
         self.full_image = full_image
         self.labels = labels
-        self.version = 0  # bumped when the model changes; keys the caches
-        self._predictions: dict[tuple[str, int], Prediction] = {}
-        self._cache: dict[tuple[str, int, int], Scored] = {}
+        self.failed: dict[str, str] = {}  # id -> why its image cannot be read
+        self._predictions: dict[tuple[str, str], Prediction] = {}
+        self._cache: dict[tuple[str, str, int], Scored] = {}
         self._images: dict[str, np.ndarray] = {}
         self._lock = threading.RLock()
 
     def image(self, id: str) -> np.ndarray:
+        """The decoded image; an unreadable one raises ``CornellFormatError`` (once decoded,
+        every time after from ``failed``)."""
         with self._lock:
+            if id in self.failed:
+                raise CornellFormatError(self.entries[self.index_of[id]].image_path, None, self.failed[id])
             if id not in self._images:
-                self._images[id] = load_image(self.entries[self.index_of[id]].image_path)
+                try:
+                    self._images[id] = load_image(self.entries[self.index_of[id]].image_path)
+                except CornellFormatError as error:
+                    self.failed[id] = error.message
+                    raise
             return self._images[id]
 
     def revision(self, id: str) -> int:
-        """The label revision of an image (0 without corrections or without a labels store)."""
+        """The label revision of an image (0 without corrections or a labels store, -1 when
+        its corrections file is unreadable)."""
         if self.labels is None or self.entries[self.index_of[id]].pos is None:
             return 0
         try:
@@ -107,34 +121,54 @@ class Session:
         except CornellFormatError:
             return -1
 
+    def labels_of(self, id: str) -> tuple[list[Label], str | None]:
+        """The image's corrected positives with their uids, and why they are read-only (its
+        corrections file is unreadable: then the originals) or ``None``."""
+        entry = self.entries[self.index_of[id]]
+        originals = [] if entry.pos is None else [Label(g, "original", f"o{i}") for i, g in enumerate(entry.pos)]
+        if self.labels is None or entry.pos is None:
+            return originals, None
+        try:
+            return self.labels.labels(id), None
+        except CornellFormatError as error:
+            return originals, str(error)
+
     def entry(self, id: str) -> Entry:
         """The image with its corrected positives (the originals if its corrections are corrupt)."""
         entry = self.entries[self.index_of[id]]
         if self.labels is None or entry.pos is None:
             return entry
-        try:
-            return replace(entry, pos=self.labels.corrected(id))
-        except CornellFormatError:
-            return entry
+        labels, _ = self.labels_of(id)
+        return replace(entry, pos=np.array([label.grasp for label in labels], float).reshape(-1, 5))
 
     def scored(self, id: str) -> Scored:
-        """Cached results for image ``id``: inference once per model version, the comparison
-        with the GTs once per label revision."""
+        """Cached results for image ``id``: inference once per model, the comparison with the
+        GTs once per label revision. Raises ``CornellFormatError`` for an unreadable image."""
         with self._lock:
-            key = (id, self.version, self.revision(id))
+            key = (id, self.model, self.revision(id))
             if key not in self._cache:
-                if (id, self.version) not in self._predictions:
-                    self._predictions[(id, self.version)] = self.detector.predict(self.image(id), self.full_image)
                 image = self.image(id)
-                self._cache[key] = score(self.detector, self._predictions[(id, self.version)], image.shape[:2],
+                if (id, self.model) not in self._predictions:
+                    self._predictions[(id, self.model)] = self.detector.predict(image, self.full_image)
+                self._cache[key] = score(self.detector, self._predictions[(id, self.model)], image.shape[:2],
                                          self.entry(id).pos, self.full_image)
             return self._cache[key]
 
-    def cached(self, id: str) -> Scored | None:
-        """``scored(id)`` if the image's inference is done already (no network run), else None."""
-        return self.scored(id) if (id, self.version) in self._predictions else None
+    def predicted(self, id: str) -> bool:
+        """Whether the current model's inference of image ``id`` is done."""
+        return (id, self.model) in self._predictions
 
-    def set_detector(self, detector: Detector) -> None:
+    def cached(self, id: str) -> Scored | None:
+        """``scored(id)`` if the image's inference with the current model is done (no network
+        run), else None."""
         with self._lock:
-            self.detector = detector
-            self.version += 1
+            return self.scored(id) if (id, self.model) in self._predictions else None
+
+    def progress(self) -> tuple[int, int]:
+        """``(scored, unreadable)`` images for the current model."""
+        with self._lock:
+            return sum((e.id, self.model) in self._predictions for e in self.entries), len(self.failed)
+
+    def set_detector(self, detector: Detector, name: str) -> None:
+        with self._lock:
+            self.detector, self.model = detector, name

@@ -33,7 +33,7 @@ from grasp_viz.augment import MAX_ANGLE, MAX_SHIFT
 from grasp_viz.cornell import open_cornell
 from grasp_viz.crops import crop_items, open_crops
 from grasp_viz.data import GraspDataset, cornell_items, collate
-from grasp_viz.detector import Detector, checkpoint_dict
+from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
 from grasp_viz.loss import fcgn_loss, targets
@@ -130,6 +130,12 @@ def batches(dataset: GraspDataset, batch_size: int, seed: int):
 def train(cfg: TrainConfig) -> Path:
     """Train; returns the path of the best checkpoint (by validation top-1, the later on ties;
     without a validation part, the last)."""
+    for name in ("iterations", "batch_size", "eval_every"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be at least 1, not {getattr(cfg, name)}")
+    # Checkpoints first: a bad file is an error before minutes of loading images.
+    init = read_checkpoint(cfg.init) if cfg.init is not None else None
+    resume = read_checkpoint(cfg.resume, resumable=True) if cfg.resume is not None else None
     torch.set_num_threads(cfg.threads)
     train_seed = cfg.seed if cfg.train_seed is None else cfg.train_seed
     torch.manual_seed(train_seed)
@@ -142,13 +148,16 @@ def train(cfg: TrainConfig) -> Path:
         train_items += cornell_items(extra, extra.ids)
     if cfg.crops is not None:
         train_items += crop_items(open_crops(cfg.crops))
+    if len(train_items) < cfg.batch_size:  # batches() would never yield a batch: a silent hang
+        raise ValueError(f"{cfg.dataset}: {len(train_items)} training images, fewer than the batch size "
+                         f"{cfg.batch_size}")
     val_items = cornell_items(data, val_ids, store)
     anchors = cfg.anchors()
 
     model = FCGN(cfg.backbone, k=anchors.k)
-    if cfg.init is not None:
-        model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True)["state_dict"])
-    elif cfg.pretrained is not None and cfg.resume is None:
+    if init is not None:
+        load_weights(model, init, cfg.init)
+    elif cfg.pretrained is not None and resume is None:
         load_imagenet(model, cfg.pretrained)
     # channels_last: oneDNN's depthwise convolutions train ~10x faster in it on the CPU
     # (MobileNetV2, batch 8 at 320 px, forward + backward: 0.65 s against 7.1 s).
@@ -163,18 +172,27 @@ def train(cfg: TrainConfig) -> Path:
     else:
         raise ValueError(f"optimizer must be 'adamw' or 'sgd', not {cfg.optimizer!r}")
     start, history, best = 0, [], None
-    if cfg.resume is not None:
-        checkpoint = torch.load(cfg.resume, map_location="cpu", weights_only=True)
-        model.load_state_dict(checkpoint["state_dict"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        start, history, best = checkpoint["step"], checkpoint["history"], checkpoint.get("best")
+    if resume is not None:
+        load_weights(model, resume, cfg.resume)
+        try:
+            optimizer.load_state_dict(resume["optimizer"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{cfg.resume}: its optimizer state does not fit this run ({error})") from error
+        start, history, best = resume["step"], resume.get("history", []), resume.get("best")
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     config = {key: str(value) if isinstance(value, Path) else value for key, value in asdict(cfg).items()}
     config["extra"] = [str(root) for root in cfg.extra]
     ids = {"train": train_ids, "val": val_ids, "test": test_ids}
 
+    def diverged(step: int, why: str) -> ValueError:
+        return ValueError(f"training diverged at step {step}: {why}; stopped, {cfg.out} keeps only checkpoints "
+                          "from before (a lower --lr may help)")
+
     def save(name: str, step: int, metrics: dict, resumable: bool) -> Path:
+        bad = nonfinite(model.state_dict())
+        if bad:  # a step can turn the weights inf with a finite loss; keep the good checkpoint
+            raise diverged(step, f"{len(bad)} weight tensors are not finite, e.g. {bad[0]}")
         path = cfg.out / name
         checkpoint = checkpoint_dict(model, anchors, config=config, ids=ids, step=step, metrics=metrics,
                                      history=history, best=best)
@@ -197,11 +215,14 @@ def train(cfg: TrainConfig) -> Path:
         outputs = model(images.contiguous(memory_format=torch.channels_last))
         matches, deltas = targets(gts, outputs["grid"], anchors)
         losses = fcgn_loss(outputs, matches, deltas)
+        if not torch.isfinite(losses["loss"]):  # stop before the step spreads it into every weight
+            raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         optimizer.step()
         record = {"step": step + 1, **{k: v.item() for k, v in losses.items()}, "lr": get_lr(cfg, step)}
         bar.set_postfix(loss=f"{record['loss']:.3f}", cls=f"{record['cls']:.3f}", reg=f"{record['reg']:.4f}")
+        history.append(record)  # before best.pt is saved below, so its history ends at its own step
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations:
             record["val"] = validate(model, anchors, val_items)
             record["images_per_s"] = cfg.batch_size * cfg.eval_every / (time.perf_counter() - tic)
@@ -215,7 +236,6 @@ def train(cfg: TrainConfig) -> Path:
             bar.write(f"step {step + 1}: loss {record['loss']:.3f}  val top-1 {record['val']:.3f}"
                       f"  ({record['images_per_s']:.1f} img/s)")
             tic = time.perf_counter()
-        history.append(record)
         if cfg.log is not None:
             with open(cfg.log, "a") as log:
                 log.write(json.dumps(record) + "\n")

@@ -95,14 +95,15 @@ def hit_test(point, layers: dict[str, tuple[np.ndarray, np.ndarray]]) -> tuple[s
 
     Args:
         layers: kind -> ``(grasps (N, 5), ids (N,))`` as drawn; ``ids`` are what the
-            selection stores (anchor index for predictions, row for GTs).
+            selection stores (anchor index for predictions, uid for labels, row for GT
+            negatives).
     """
     best, best_area = None, np.inf
     for kind, (grasps, ids) in layers.items():
         inside = contains(grasps, point)
         for g, i in zip(grasps[inside], ids[inside]):
             if g[2] * g[3] < best_area:
-                best, best_area = (kind, int(i)), g[2] * g[3]
+                best, best_area = (kind, i.item() if isinstance(i, np.generic) else i), g[2] * g[3]
     return best
 
 
@@ -146,12 +147,15 @@ def image_summary(s: Scored, entry: Entry, view: View) -> str:
     return "\n".join(lines)
 
 
-def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View) -> tuple[str, dict]:
+def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View,
+                    unreadable: int = 0) -> tuple[str, dict]:
     """Markdown with Tables I and II at the tab's thresholds, and the data for two plots:
-    accuracy against the Jaccard threshold, and the score histogram of correct vs wrong top-1s."""
+    accuracy against the Jaccard threshold, and the score histogram of correct vs wrong top-1s.
+    ``unreadable`` images are counted and left out of every figure."""
     done = [e for e in entries if e.id in scored and e.pos is not None]
+    skipped = f", {unreadable} unreadable and left out" if unreadable else ""
     if not done:
-        return "No labelled image scored yet.", {}
+        return f"No labelled image scored yet{skipped}.", {}
     top = [scored[e.id] for e in done]
 
     def accuracy(j, a):
@@ -160,7 +164,7 @@ def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View)
     row = " ".join(f"{100 * accuracy(j, view.angle_threshold):.1f}" for j in TABLE_I_JACCARDS)
     col = " ".join(f"{100 * accuracy(view.jaccard_threshold, a):.1f}" for a in (30.0, 25.0, 20.0, 15.0, 10.0))
     text = "\n".join([
-        f"**Dataset** ({len(done)} of {len(entries)} images scored)",
+        f"**Dataset** ({len(done)} of {len(entries)} images scored{skipped})",
         f"- top-1 accuracy at Jaccard > {view.jaccard_threshold:.2f}, angle < {view.angle_threshold:.0f}°: "
         f"**{100 * accuracy(view.jaccard_threshold, view.angle_threshold):.1f} %**",
         f"- Table I (angle < {view.angle_threshold:.0f}°), Jaccard > 20/25/30/35 %: {row}",

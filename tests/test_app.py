@@ -77,14 +77,22 @@ def browser_page(browser, app):
 
 
 @contextlib.contextmanager
-def running(session):
+def running(session, score=False):
+    """The app's threads as ``serve`` runs them (the background scorer only with ``score``),
+    stopped and joined at the end."""
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     app = App(server, session)
-    threading.Thread(target=app.run, daemon=True).start()
-    threading.Thread(target=app.watch, daemon=True).start()
-    yield app
-    app.stop()
-    server.stop()
+    threads = [threading.Thread(target=target, daemon=True)
+               for target in (app.run, app.watch, *([app.score_all] if score else []))]
+    for thread in threads:
+        thread.start()
+    try:
+        yield app
+    finally:
+        app.stop()
+        for thread in threads:
+            thread.join(60)
+        server.stop()
 
 
 @pytest.fixture(scope="module")
@@ -232,7 +240,7 @@ def test_teaching_mode_walkthrough_and_numbers(app, page):
     wait_for(lambda: "gt_pos" in tab.drawn and "pred" not in tab.drawn, what="GTs only")
     app.click(cid, entry.pos[2, :2])
     wait_for(lambda: tab.view.selected is not None, what="a GT selected")
-    assert tab.view.selected[0] == "gt_pos" and tab.view.teach_gt == tab.view.selected[1]
+    assert tab.view.selected[0] == "gt_pos" and tab.view.selected[1] == f"o{tab.view.teach_gt}"
 
 
 def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser):
@@ -283,23 +291,23 @@ def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser)
         # mark an original label wrong: it leaves the corrected set, its file stays as it was
         wait_for(lambda: tab.revision == 4, what="the redraw")
         original = dataset["pcd0000"].pos_path.read_bytes()
-        tab.view.selected = ("gt_pos", 0)
+        tab.view.selected = ("gt_pos", "o0")
         app.delete(cid)
         wait_for(lambda: len(store.labels("pcd0000")) == n + 1, what="delete")
         assert dataset["pcd0000"].pos_path.read_bytes() == original
 
-        # another writer changed the image meanwhile: this tab's edit is refused, not merged blindly
+        # another writer moved the label this tab shows: this tab's edit of it is refused, not merged blindly
         wait_for(lambda: tab.revision == 5, what="the redraw")
-        store.add("pcd0000", [320, 240, 30, 15, 0])  # e.g. a second tab
-        tab.view.selected = ("pred", int(s.order[1]))
-        app.accept(cid)
-        time.sleep(0.5)
-        assert len(store.labels("pcd0000")) == n + 2  # only the other writer's grasp
-        assert store.labels("pcd0000")[-1].source == "added"
+        accepted = store.labels("pcd0000")[-1]
+        tab.view.selected = ("gt_pos", accepted.uid)
+        store.replace("pcd0000", accepted, [320, 240, 30, 15, 0])  # e.g. a second tab, before this one redraws
+        app.delete(cid)
+        assert len(store.labels("pcd0000")) == n + 1 and store.labels("pcd0000")[-1].uid == accepted.uid
+        np.testing.assert_allclose(store.labels("pcd0000")[-1].grasp, [320, 240, 30, 15, 0])
 
         # drag a handle of a selected label: the jaw p1 moves, p0 stays
         wait_for(lambda: tab.revision == 6, what="the redraw")
-        tab.view.selected = ("gt_pos", 0)
+        tab.view.selected = ("gt_pos", "o1")
         label = store.labels("pcd0000")[0]
         target = handle_points(label.grasp)["p1"] + [5.0, -3.0]
         app.move_handle(cid, "p1", target)
@@ -343,17 +351,16 @@ def test_retrain_from_the_browser_moves_the_progress_bar_and_changes_the_model(t
             browser_page(browser, app) as page:
         app.retrainer.iterations = 6  # a short retrain
         tab = tab_of(app)
-        version = app.session.version
         page.get_by_role("button", name="Retrain", exact=True).click()
         wait_for(lambda: app.retrainer.status.state == "running", what="the retrain to start")
         wait_for(lambda: 0 < tab.handles["progress"].value, timeout=120, what="the progress bar to move")
-        wait_for(lambda: app.session.version == version + 1, timeout=120, what="the new model")
+        wait_for(lambda: app.session.model == "v1 (retrained)", timeout=120, what="the new model")
         assert tab.handles["model"].value == "v1 (retrained)"
-        assert (tmp_path / "labels" / "models" / "v1" / "best.pt").exists()
+        assert (tmp_path / "labels" / "models" / "v1" / "last.pt").exists()
         wait_for(lambda: "Retrained → v1" in page.inner_text("body"), what="the result in the page")
-        assert "before / corrected" in tab.handles["retrain"].content
-        wait_for(lambda: tab.shown and tab.shown[1] == app.session.version, what="predictions refreshed")
-        app.switch_model("shipped / initial")  # and back to the earlier model
+        assert "held-out images (object-wise" in tab.handles["compare"].content
+        wait_for(lambda: tab.shown and tab.shown[1] == "v1 (retrained)", what="predictions refreshed")
+        app.switch_model("shipped")  # and back to the earlier model
         assert app.session.detector.meta["path"].endswith("initial.pt")
 
 
@@ -369,10 +376,376 @@ def test_a_killed_retrain_is_reported_and_keeps_the_model(tmp_path, browser):
             browser_page(browser, app):
         app.retrainer.iterations = 500
         tab = tab_of(app)
-        version = app.session.version
         app.retrain(tab.client.client_id)
         wait_for(lambda: app.retrainer.status.step > 0, timeout=120, what="training to run")
         app.retrainer.process.kill()  # as if the OOM killer struck
         wait_for(lambda: app.retrainer.status.state == "failed", what="the failure")
         wait_for(lambda: "Retrain failed" in tab.handles["retrain"].content, what="the report")
-        assert app.session.version == version and "exit code -9" in app.retrainer.status.message
+        message = app.retrainer.status.message
+        assert app.session.model == "shipped" and "killed by SIGKILL" in message
+        assert "it/s" not in message and "train:" not in message  # no progress-bar text
+
+
+# --- trust: isolation, identity, errors told, clients checked (issue 11) ------------------
+
+class RawTab:
+    """A tab without a browser: a raw websocket client that speaks viser's protocol (msgpack
+    messages, the ``viser-v<version>`` subprotocol), as a script or another site could."""
+
+    def __init__(self, app, origin=None):
+        import msgspec
+        from websockets.sync.client import connect
+
+        self.msgpack = msgspec.msgpack
+        headers = {"Origin": origin} if origin else {}
+        self.ws = connect(f"ws://127.0.0.1:{app.server.get_port()}", subprotocols=[f"viser-v{viser.__version__}"],
+                          additional_headers=headers, max_size=None, open_timeout=10)
+        self.closed = threading.Event()
+        self.close_code = None
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self):
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            while True:
+                self.ws.recv()
+        except ConnectionClosed as closed:
+            self.close_code = closed.rcvd.code if closed.rcvd else None
+        finally:
+            self.closed.set()
+
+    def send(self, message: dict) -> None:
+        self.ws.send(self.msgpack.encode(message))
+
+    def open(self):
+        """Say hello as the viewer does: its first camera message makes it a client."""
+        self.send({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [320.0, 240.0, -1200.0],
+                   "fov": 0.8, "near": 1.0, "far": 12000.0, "image_height": 800, "image_width": 1280,
+                   "look_at": [320.0, 240.0, 0.0], "up_direction": [0.0, -1.0, 0.0]})
+        return self
+
+    def set(self, handle, value) -> None:
+        """A GuiUpdateMessage for ``handle``, with any value at all."""
+        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {"value": value}})
+
+    def close(self):
+        self.ws.close()
+
+
+@contextlib.contextmanager
+def raw_tabs(app, count):
+    """``count`` connected raw tabs, each rendered once, as ``Tab`` objects of the app."""
+    before = set(app.tabs)
+    clients = [RawTab(app).open() for _ in range(count)]
+    wait_for(lambda: len(set(app.tabs) - before) == count and all(app.tabs[c].shown for c in set(app.tabs) - before),
+             what="the raw tabs' first render")
+    tabs = [app.tabs[c] for c in sorted(set(app.tabs) - before)]
+    try:
+        yield tabs
+    finally:
+        for client in clients:
+            client.close()
+
+
+@pytest.fixture
+def told(monkeypatch):
+    """Every notification the app sends: (client id, title, body, is an error)."""
+    said = []
+    original = App.tell
+
+    def tell(self, client_id, title, body, error=True):
+        said.append((client_id, title, body, error))
+        original(self, client_id, title, body, error)
+    monkeypatch.setattr(App, "tell", tell)
+    return said
+
+
+@pytest.fixture
+def labelled(tmp_path, request):
+    """The app on the demo set with a label store, its threads running (the background
+    scorer too, for a test marked ``scoring``)."""
+    from grasp_viz.cornell import open_cornell
+    from grasp_viz.labels import LabelStore
+
+    store = LabelStore(tmp_path / "labels", open_cornell(DEMO_ROOT))
+    score = request.node.get_closest_marker("scoring") is not None
+    with running(Session(open_entries(DEMO_ROOT), untrained_detector(), labels=store), score=score) as app:
+        yield app, store
+
+
+def test_an_error_drawing_one_tab_is_told_to_it_and_the_others_keep_working(labelled, told, monkeypatch):
+    app, _ = labelled
+    with raw_tabs(app, 2) as (a, b):
+        real = App._teach
+
+        def broken(self, tab, *args):
+            if tab is a:
+                raise RuntimeError("injected")
+            return real(self, tab, *args)
+        monkeypatch.setattr(App, "_teach", broken)
+        app.step(a.client.client_id, 1)
+        app.step(b.client.client_id, 2)
+        wait_for(lambda: b.shown and b.shown[0] == "pcd0002", what="tab B drawn after tab A failed")
+        wait_for(lambda: any(c == a.client.client_id and t == "Error: drawing" and "injected" in body
+                             for c, t, body, _ in told), what="tab A told")
+        assert not any(c == b.client.client_id for c, *_ in told)
+        monkeypatch.setattr(App, "_teach", real)  # the cause is gone: tab A draws again
+        app.step(a.client.client_id, 2)
+        wait_for(lambda: a.shown and a.shown[0] == "pcd0003", what="tab A drawn again")
+
+
+def test_undo_while_the_drawn_label_is_selected(labelled, told):
+    app, store = labelled
+    n = len(store.labels("pcd0000"))
+    with raw_tabs(app, 1) as (tab,):
+        cid = tab.client.client_id
+        tab.view.mode = "draw"
+        app.drag(cid, "start", np.array([250.0, 300]), np.array([250.0, 300]))
+        app.drag(cid, "end", np.array([250.0, 300]), np.array([300.0, 260]))
+        wait_for(lambda: len(tab.labels) == n + 1, what="the drawn label redrawn")
+        uid = store.labels("pcd0000")[-1].uid
+        tab.view.selected = ("gt_pos", uid)
+        app.mark(cid)
+        wait_for(lambda: tab.drawn.get("gt_pos") is not None and uid in tab.drawn["gt_pos"][1], what="selected")
+        app.undo(cid)
+        wait_for(lambda: len(tab.labels) == n and tab.view.selected is None, what="undone and deselected")
+        app.step(cid, 1)
+        wait_for(lambda: tab.shown[0] == "pcd0001", what="the tab still renders")
+    assert not [t for *_, t, _, error in told if error]
+
+
+def test_undo_takes_back_only_this_tabs_step(labelled, told):
+    app, store = labelled
+    n = len(store.labels("pcd0000"))
+    with raw_tabs(app, 2) as (a, b):
+        app.edit(a.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        app.edit(b.client.client_id, lambda s, id: s.add(id, [200, 300, 30, 15, 0]))
+        app.undo(a.client.client_id)
+        labels = store.labels("pcd0000")
+        assert len(labels) == n + 1
+        np.testing.assert_allclose(labels[-1].grasp, [200, 300, 30, 15, 0])  # B's edit survives A's undo
+        # B moves its label; B's undo of the move works, A's redo of nothing changes nothing
+        app.redo(a.client.client_id)
+        assert len(store.labels("pcd0000")) == n + 2
+        app.undo(b.client.client_id)
+        assert [l.grasp.tolist() for l in store.labels("pcd0000")[n:]] == [[300, 200, 30, 15, 0]]
+
+
+def test_undo_of_a_label_another_tab_changed_is_refused_with_a_notice(labelled, told):
+    app, store = labelled
+    with raw_tabs(app, 2) as (a, b):
+        app.edit(a.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        wait_for(lambda: any(l.grasp[0] == 300 for l in b.labels.values()), what="B sees A's label")
+        label = next(l for l in b.labels.values() if l.grasp[0] == 300)
+        b.view.selected = ("gt_pos", label.uid)
+        app.move_handle(b.client.client_id, "centre", np.array([310.0, 210.0]))
+        app.undo(a.client.client_id)
+        assert any(c == a.client.client_id and t == "Not undone" and label.uid in body for c, t, body, _ in told)
+        np.testing.assert_allclose(store.labels("pcd0000")[-1].grasp, [310, 210, 30, 15, 0])
+
+
+def test_another_tabs_delete_never_moves_this_tabs_selection(labelled, told):
+    app, store = labelled
+    with raw_tabs(app, 2) as (a, b):
+        a.view.selected = ("gt_pos", "o2")
+        b.view.selected = ("gt_pos", "o1")
+        app.delete(b.client.client_id)  # B deletes the label before A's
+        wait_for(lambda: "o1" not in a.labels, what="A redrawn")
+        assert a.view.selected == ("gt_pos", "o2")
+        app.delete(a.client.client_id)  # removes the label A chose, not the one now at its place
+        assert {e["index"] for e in store.read("pcd0000")["removed"]} == {1, 2}
+        # B deletes A's selected label: A's selection is cleared, and A is told
+        a.view.selected = ("gt_pos", "o3")
+        app.mark(a.client.client_id)
+        wait_for(lambda: "o3" in a.labels, what="A redrawn")
+        b.view.selected = ("gt_pos", "o3")
+        app.delete(b.client.client_id)
+        wait_for(lambda: a.view.selected is None, what="A's selection cleared")
+        assert any(c == a.client.client_id and t == "Selection cleared" for c, t, *_ in told)
+        app.delete(a.client.client_id)  # nothing selected: nothing removed
+        assert {e["index"] for e in store.read("pcd0000")["removed"]} == {1, 2, 3}
+
+
+def test_an_unreadable_image_is_marked_skipped_and_told(tmp_path, told):
+    root = tmp_path / "demo"
+    shutil.copytree(DEMO_ROOT, root)
+    png = (root / "pcd0004r.png").read_bytes()
+    (root / "pcd0004r.png").write_bytes(png[:len(png) // 3])  # truncated: the header reads, the pixels do not
+    from grasp_viz.cornell import open_cornell
+    from grasp_viz.labels import LabelStore
+
+    store = LabelStore(tmp_path / "labels", open_cornell(root))
+    with running(Session(open_entries(root), untrained_detector(), labels=store), score=True) as app:
+        wait_for(lambda: app.session.progress() == (29, 1), timeout=120, what="every other image scored")
+        assert "cannot decode image" in app.session.failed["pcd0004"]
+        with raw_tabs(app, 1) as (tab,):
+            cid = tab.client.client_id
+            wait_for(lambda: "1 unreadable" in tab.handles["dataset"].content, what="the summary's count")
+            app.jump(cid, "pcd0004")
+            wait_for(lambda: "cannot be shown" in tab.handles["position"].content, what="the notice")
+            assert tab.shown is None and "pcd0004r.png" in tab.handles["position"].content
+            app.step(cid, 1)
+            wait_for(lambda: tab.shown and tab.shown[0] == "pcd0005", what="the next image")
+            tab.view.filter = "failures"
+            app.mark(cid)
+            wait_for(lambda: tab.shown and tab.shown[0] != "pcd0004", what="the failure filter")
+            from grasp_viz.view import filtered_ids
+            assert "pcd0004" not in filtered_ids(app.session.entries, app._scored(), tab.view)
+
+
+def test_a_tampered_corrections_file_shows_its_image_read_only(labelled, told):
+    app, store = labelled
+    (store.directory).mkdir(parents=True, exist_ok=True)
+    (store.directory / "pcd0000.json").write_text('{"id": "pcd0000", "revision": 1, "added": '
+                                                 '[{"grasp": [NaN, 1, 2, 3, 4], "source": "added"}]}')
+    with raw_tabs(app, 1) as (tab,):
+        cid = tab.client.client_id
+        wait_for(lambda: "Read-only" in tab.handles["position"].content, what="the notice")
+        assert "pcd0000.json" in tab.handles["position"].content
+        assert len(tab.labels) == len(store.dataset["pcd0000"].pos)  # the originals are shown
+        tab.view.selected = ("gt_pos", "o0")
+        app.delete(cid)
+        assert any(t == "Not saved" and "pcd0000.json" in body for _, t, body, _ in told)
+        app.step(cid, 1)  # the next image is editable
+        wait_for(lambda: tab.shown and tab.shown[0] == "pcd0001", what="the next image")
+        app.edit(cid, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        assert store.read("pcd0001")["revision"] == 1
+
+
+def test_failed_saves_and_exports_say_why_and_lose_nothing(labelled, told, monkeypatch):
+    import errno
+
+    import grasp_viz.labels as labels_module
+
+    app, store = labelled
+    with raw_tabs(app, 1) as (tab,):
+        cid = tab.client.client_id
+        app.edit(cid, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        saved = store.read("pcd0000")
+
+        def full(path, text):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        write = labels_module.atomic_write_text
+        monkeypatch.setattr(labels_module, "atomic_write_text", full)
+        tab.view.mode = "draw"
+        app.drag(cid, "start", np.array([250.0, 300]), np.array([250.0, 300]))
+        app.drag(cid, "end", np.array([250.0, 300]), np.array([300.0, 260]))
+        assert told[-1][1] == "Not saved" and "No space left on device" in told[-1][2] and "pcd0000.json" in told[-1][2]
+        assert store.read("pcd0000") == saved and len(tab.view.undo["pcd0000"]) == 1
+        app.undo(cid)  # an undo that cannot be written stays on the stack
+        assert told[-1][1] == "Not undone" and len(tab.view.undo["pcd0000"]) == 1
+        monkeypatch.setattr(labels_module, "atomic_write_text", write)  # the disk has room again
+        app.undo(cid)
+        assert store.read("pcd0000")["added"] == []
+
+        def no_room(self, out_dir):
+            raise OSError(errno.ENOSPC, "No space left on device", str(out_dir))
+        monkeypatch.setattr(labels_module.LabelStore, "export_cornell", no_room)
+        app.export(cid)
+        assert told[-1][1] == "Not exported" and "No space left on device" in told[-1][2]
+
+
+def test_a_labels_folder_under_a_file_is_told_not_a_traceback(tmp_path, told):
+    from grasp_viz.cornell import open_cornell
+    from grasp_viz.labels import LabelStore
+
+    (tmp_path / "file").write_text("x")
+    store = LabelStore(tmp_path / "file" / "labels", open_cornell(DEMO_ROOT))
+    with running(Session(open_entries(DEMO_ROOT), untrained_detector(), labels=store)) as app, \
+            raw_tabs(app, 1) as (tab,):
+        app.edit(tab.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        assert told[-1][1] == "Not saved" and "Not a directory" in told[-1][2]
+
+
+def test_a_handle_dropped_outside_the_image_is_refused(labelled, told):
+    app, store = labelled
+    with raw_tabs(app, 1) as (tab,):
+        cid = tab.client.client_id
+        tab.view.selected = ("gt_pos", "o0")
+        app.move_handle(cid, "centre", np.array([5000.0, 240.0]))
+        assert told[-1][1] == "Not saved" and "outside the 640x480 image" in told[-1][2]
+        tab.view.selected = ("gt_pos", "o0")
+        app.move_handle(cid, "p1", np.array([np.nan, 240.0]))
+        assert told[-1][1] == "Not saved" and "finite" in told[-1][2]
+        assert store.read("pcd0000")["revision"] == 0
+
+
+@pytest.mark.parametrize("origin, host, ok", [
+    (None, "127.0.0.1:8080", True),  # no web page: a local script
+    ("http://127.0.0.1:8080", "127.0.0.1:8080", True),
+    ("http://localhost:8080", "localhost:8080", True),
+    ("http://[::1]:8080", "[::1]:8080", True),
+    ("http://evil.example", "127.0.0.1:8080", False),
+    ("http://127.0.0.1:9999", "127.0.0.1:8080", False),  # another local server's page
+    ("http://evil.example:8080", "evil.example:8080", False),  # DNS rebinding
+    ("null", "127.0.0.1:8080", False),  # a sandboxed frame or a file:// page
+    ("http://127.0.0.1:8080", None, False),
+])
+def test_same_origin(origin, host, ok):
+    from grasp_viz.app import same_origin
+
+    assert same_origin(origin, host, "127.0.0.1") is ok
+
+
+def test_a_websocket_from_another_sites_page_is_refused(labelled):
+    app, store = labelled
+    port = app.server.get_port()
+    evil = RawTab(app, origin="http://evil.example")  # closed before any message of it is read
+    assert evil.closed.wait(10) and evil.close_code == 1008
+    time.sleep(0.5)
+    assert not app.tabs
+    own = RawTab(app, origin=f"http://127.0.0.1:{port}").open()
+    wait_for(lambda: len(app.tabs) == 1, what="the own page's tab")
+    assert not own.closed.is_set()
+    own.close()
+
+
+def test_values_that_no_control_offers_are_refused(labelled, told):
+    app, _ = labelled
+    client = RawTab(app).open()
+    wait_for(lambda: len(app.tabs) == 1 and next(iter(app.tabs.values())).shown, what="the tab")
+    (tab,) = app.tabs.values()
+    tab.view.teach = True
+    client.set(tab.handles["teach_gt"], "GT -99")
+    wait_for(lambda: any(t == "Refused" and "GT -99" in body for _, t, body, _ in told), what="the refusal")
+    assert tab.view.teach_gt == 0 and tab.handles["teach_gt"].value == "GT 0"
+    slider = next(h for h in tab.client.gui._gui_input_handle_from_uuid.values() if getattr(h, "label", "") == "Score ≥")
+    client.set(slider, float("nan"))
+    wait_for(lambda: any(t == "Refused" and "nan" in body for _, t, body, _ in told), what="NaN refused")
+    client.set(slider, 7.0)  # past the slider's range
+    wait_for(lambda: any(t == "Refused" and "7.0" in body for _, t, body, _ in told), what="7.0 refused")
+    assert tab.view.score_threshold == pytest.approx(0.3)
+    app.step(tab.client.client_id, 1)
+    wait_for(lambda: tab.shown[0] == "pcd0001", what="the tab still renders")
+    client.close()
+
+
+@pytest.mark.scoring
+def test_after_a_model_switch_every_figure_follows_the_model(labelled):
+    app, _ = labelled
+    with raw_tabs(app, 1) as (tab,):
+        wait_for(lambda: app.session.progress()[0] == 30, timeout=120, what="scored with the first model")
+        wait_for(lambda: "scored 30 / 30 with shipped" in tab.handles["position"].content, what="the header")
+        torch.manual_seed(1)
+        app._set_model(Detector(FCGN().eval(), AnchorConfig(), {}), "other")
+        wait_for(lambda: "model **other**" in tab.handles["position"].content, timeout=120, what="the new model named")
+        wait_for(lambda: "scored 30 / 30 with other" in tab.handles["position"].content, timeout=120,
+                 what="every image scored again")
+        assert tab.shown[1] == "other" and "30 of 30 images scored" in tab.handles["dataset"].content
+        for e in app.session.entries:  # each image scored by each model (untrained heads: tiny outputs)
+            assert not np.array_equal(app.session._predictions[(e.id, "shipped")].deltas,
+                                      app.session._predictions[(e.id, "other")].deltas)
+        app.switch_model("shipped")  # back: its results are still cached, named as they are
+        wait_for(lambda: "model **shipped**" in tab.handles["position"].content and
+                 "scored 30 / 30 with shipped" in tab.handles["position"].content, timeout=120,
+                 what="back to the first model")
+
+
+@pytest.mark.scoring
+def test_a_tab_follows_edits_made_by_another_process(labelled):
+    app, store = labelled
+    with raw_tabs(app, 1) as (tab,):
+        n = len(tab.labels)
+        store.add("pcd0000", [300, 200, 30, 15, 0])  # as a second `serve` on the same folder would: no mark()
+        wait_for(lambda: len(tab.labels) == n + 1, timeout=120, what="the tab redrawn with the other edit")

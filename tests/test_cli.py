@@ -1,4 +1,7 @@
 import json
+import os
+import pickle
+import shutil
 import subprocess
 import sys
 
@@ -93,3 +96,145 @@ def test_data_writes_split_files(tmp_path, capsys):
     objects = read_split(tmp_path / "splits" / "d-object-5fold-seed0.txt")
     assert sorted(i for f in image for i in f) == sorted(i for f in objects for i in f) and len(image) == 5
     assert "wrote" in capsys.readouterr().out
+
+
+def cli(*args, timeout=120):
+    """``grasp-viz ARGS`` in a child process: a hang fails the test (TimeoutExpired) instead
+    of blocking the suite."""
+    return subprocess.run([sys.executable, "-m", "grasp_viz.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def error_lines(stderr):
+    """stderr without the expected warning of a training from scratch."""
+    return [line for line in stderr.splitlines() if "training from scratch" not in line]
+
+
+PIPE_RUNS = {  # a named pipe as an image of the dataset, or as the checkpoint
+    "data": lambda root, ckpt, out: ["data", root],
+    "eval": lambda root, ckpt, out: ["eval", "--dataset", root, "--checkpoint", ckpt],
+    "predict": lambda root, ckpt, out: ["predict", root, "--checkpoint", ckpt],
+    "serve": lambda root, ckpt, out: ["serve", "--dataset", root, "--checkpoint", ckpt],
+    "train": lambda root, ckpt, out: ["train", "--dataset", root, "--no-pretrained", "--out", out],
+    "predict --checkpoint": lambda root, ckpt, out: ["predict", DEMO_ROOT / "pcd0000r.png",
+                                                     "--checkpoint", root / "fifo.pt"],
+    "train --init": lambda root, ckpt, out: ["train", "--no-pretrained", "--out", out, "--init", root / "fifo.pt"],
+}
+
+
+@pytest.mark.parametrize("run", PIPE_RUNS)
+def test_a_named_pipe_is_one_error_line_not_a_hang(run, checkpoint, tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    for suffix in ("r.png", "cpos.txt", "cneg.txt"):
+        shutil.copy(DEMO_ROOT / f"pcd0000{suffix}", root / f"pcd0000{suffix}")
+    shutil.copy(DEMO_ROOT / "pcd0001cpos.txt", root / "pcd0001cpos.txt")
+    fifo = root / ("fifo.pt" if "--" in run else "pcd0001r.png")
+    os.mkfifo(fifo)
+    args = PIPE_RUNS[run](root, checkpoint, tmp_path / "run")
+    out = cli(*args)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert error_lines(out.stderr) == [f"grasp-viz {args[0]}: error: {fifo}: not a regular file (a named pipe)"]
+
+
+@pytest.mark.parametrize("images, split", [
+    (27, []),  # the demo set less its validation part
+    (0, ["--folds", "1", "--fold", "0", "--val-fraction", "0"]),  # the one fold is the test fold
+])
+def test_train_with_fewer_images_than_the_batch_size_is_an_error_not_a_hang(images, split, tmp_path):
+    out = cli("train", "--batch-size", 64, "--no-pretrained", "--out", tmp_path / "run", *split)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert error_lines(out.stderr) == [
+        f"grasp-viz train: error: {DEMO_ROOT}: {images} training images, fewer than the batch size 64"]
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+class NotATensor:
+    pass
+
+
+def write_bad_checkpoint(kind, path, good):
+    """A file that ``--checkpoint``, ``--init`` or ``--resume`` must refuse, of one kind."""
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "truncated":
+        path.write_bytes(good.read_bytes()[:len(good.read_bytes()) // 2])
+    elif kind == "random bytes":
+        path.write_bytes(np.random.default_rng(0).bytes(5000))
+    elif kind == "pickle":  # an object weights_only refuses to unpickle
+        path.write_bytes(pickle.dumps({"state_dict": NotATensor()}))
+    elif kind == "plain state dict":  # as torchvision's ImageNet files: weights, no grasp-viz keys
+        torch.save(torch.nn.Linear(2, 2).state_dict(), path)
+    elif kind == "NaN weights":
+        checkpoint = torch.load(good, weights_only=True)
+        checkpoint["state_dict"]["reg_head.weight"][0, 0] = float("nan")
+        checkpoint.update(step=1, optimizer={"state": {}, "param_groups": []})  # --resume gets to the weights
+        torch.save(checkpoint, path)
+    return path
+
+
+BAD = {"empty": "is not a grasp-viz checkpoint: the file is empty",
+       "truncated": "is not a grasp-viz checkpoint: cannot load it (RuntimeError: PytorchStreamReader failed",
+       "random bytes": "is not a grasp-viz checkpoint: cannot load it (UnpicklingError",
+       "pickle": "is not a grasp-viz checkpoint: cannot load it (UnpicklingError",
+       "plain state dict": "is not a grasp-viz checkpoint: no version, model, anchors, state_dict",
+       "NaN weights": "has non-finite (NaN/inf) weights: reg_head.weight"}
+
+
+@pytest.mark.parametrize("option", ["predict --checkpoint", "train --init", "train --resume"])
+@pytest.mark.parametrize("kind", BAD)
+def test_a_bad_checkpoint_is_one_error_line_naming_it(kind, option, checkpoint, tmp_path, capsys):
+    path = write_bad_checkpoint(kind, tmp_path / f"{kind}.pt", checkpoint)
+    command, flag = option.split()
+    args = [str(DEMO_ROOT / "pcd0000r.png")] if command == "predict" else [
+        "--no-pretrained", "--out", str(tmp_path), "--iterations", "1", "--batch-size", "2"]  # short if accepted
+    assert main([command, *args, flag, str(path)]) == 2
+    out = capsys.readouterr()
+    assert out.out == ""
+    lines = error_lines(out.err)
+    assert len(lines) == 1 and lines[0].startswith(f"grasp-viz {command}: error: {path} {BAD[kind]}"), lines
+
+
+def test_resume_needs_the_optimiser_and_step_and_init_the_same_model(checkpoint, tmp_path, capsys):
+    assert main(["train", "--no-pretrained", "--out", str(tmp_path), "--resume", str(checkpoint)]) == 2
+    assert error_lines(capsys.readouterr().err) == [
+        f"grasp-viz train: error: {checkpoint} is not a grasp-viz checkpoint to resume: no optimizer, step "
+        "(a run's last.pt resumes, its best.pt does not)"]
+    other = tmp_path / "k4.pt"
+    torch.save(checkpoint_dict(FCGN("mobilenet_v2", k=4), AnchorConfig(angles=(0.0, 45.0, 90.0, 135.0))), other)
+    assert main(["train", "--no-pretrained", "--out", str(tmp_path), "--init", str(other)]) == 2
+    assert error_lines(capsys.readouterr().err) == [
+        f"grasp-viz train: error: {other} holds a mobilenet_v2 FCGN with k=4; this run builds mobilenet_v2 with "
+        "k=6 (--backbone, --k)"]
+
+
+def test_predict_never_writes_invalid_json(tmp_path, capsys):
+    # Finite but huge weights: offsets of 1e37 anchor sizes put every grasp centre at inf.
+    model = FCGN("mobilenet_v2")
+    torch.nn.init.constant_(model.reg_head.bias, 1e37)
+    path = tmp_path / "huge.pt"
+    torch.save(checkpoint_dict(model, AnchorConfig()), path)
+    output = tmp_path / "pred.json"
+    assert main(["predict", str(DEMO_ROOT / "pcd0000r.png"), "--checkpoint", str(path), "--output", str(output)]) == 2
+    assert capsys.readouterr().err == (f"grasp-viz predict: error: {path}: its predictions are not finite "
+                                       "(NaN/inf); no JSON written\n")
+    assert not output.exists()
+
+
+def test_no_progress_leaves_stderr_to_real_messages(tmp_path, capsys):
+    from grasp_viz.cli import build_parser, train_config
+
+    assert train_config(build_parser().parse_args(["train"])).progress is True
+    assert train_config(build_parser().parse_args(["train", "--no-progress"])).progress is False
+    capsys.readouterr()
+    assert main(["train", "--no-progress", "--no-pretrained", "--iterations", "1", "--batch-size", "2",
+                 "--eval-every", "1", "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert err == ("grasp-viz: no ImageNet weights (--pretrained or GRASP_VIZ_WEIGHTS): training from scratch\n")
+    assert "--no-progress" in cli("train", "--help").stdout
+
+
+def test_an_unwritable_output_is_one_error_line_naming_it(checkpoint, tmp_path, capsys):
+    assert main(["predict", str(DEMO_ROOT / "pcd0000r.png"), "--checkpoint", str(checkpoint),
+                 "--output", str(tmp_path)]) == 2  # a folder
+    assert capsys.readouterr().err == f"grasp-viz predict: error: {tmp_path}: Is a directory\n"

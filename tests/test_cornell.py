@@ -1,4 +1,5 @@
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -7,6 +8,8 @@ from PIL import Image
 from grasp_viz.cornell import (
     CornellFormatError,
     atomic_write_text,
+    list_images,
+    load_image,
     open_cornell,
     read_rectangles,
     write_rectangles,
@@ -265,6 +268,40 @@ def test_truncated_image_is_caught_by_decode_images(tmp_path):
     assert info.value.path == image
     with pytest.raises(CornellFormatError, match="cannot decode"):
         open_cornell(tmp_path, decode_images=True)
+
+
+def within(seconds, call):
+    """``call()``'s result or raised exception, run in a thread: a blocking open fails the
+    test after ``seconds`` instead of hanging the suite."""
+    outcome = []
+
+    def run():
+        try:
+            outcome.append(call())
+        except Exception as error:
+            outcome.append(error)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        pytest.fail(f"still blocked after {seconds} s")
+    return outcome[0]
+
+
+def test_a_named_pipe_is_refused_without_opening_it(tmp_path):
+    # Opening a FIFO blocks until something writes to it: it must be refused by its type.
+    make_sample(tmp_path, "pcd0001")
+    fifo = tmp_path / "pcd0002r.png"
+    os.mkfifo(fifo)
+    write(tmp_path / "pcd0002cpos.txt", RECT)
+    for call in (lambda: open_cornell(tmp_path), lambda: list_images(tmp_path), lambda: list_images(fifo),
+                 lambda: load_image(fifo)):
+        error = within(10, call)
+        assert isinstance(error, CornellFormatError), error
+        assert str(error) == f"{fifo}: not a regular file (a named pipe)" and error.path == fifo
+    lenient = within(10, lambda: open_cornell(tmp_path, strict=False))
+    assert lenient.ids == ["pcd0001"] and lenient.summary.warnings == [f"{fifo}: not a regular file (a named pipe)"]
 
 
 def test_root_errors_name_the_root(tmp_path):

@@ -1,10 +1,12 @@
+import re
+
 import numpy as np
 import pytest
 import torch
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
-from grasp_viz.detector import Detector, Prediction, checkpoint_dict, decode_outputs
+from grasp_viz.detector import Detector, Prediction, checkpoint_dict, decode_outputs, read_checkpoint
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 
@@ -78,3 +80,34 @@ def test_bad_checkpoint_and_bad_image_give_clear_errors(tmp_path):
         Detector.load(bad)
     with pytest.raises(ValueError, match="uint8 RGB"):
         zero_delta_detector().predict(np.zeros((480, 640, 3), np.float32))
+
+
+def test_read_checkpoint_wants_grasp_viz_keys_and_finite_weights(tmp_path):
+    path = tmp_path / "model.pt"
+    name = re.escape(str(path))
+    model = FCGN("mobilenet_v2")
+    torch.save(checkpoint_dict(model, AnchorConfig(), step=5, optimizer={"state": {}, "param_groups": []}), path)
+    assert read_checkpoint(path, resumable=True)["step"] == 5
+    torch.save(checkpoint_dict(model, AnchorConfig()), path)
+    assert read_checkpoint(path)["model"] == {"backbone": "mobilenet_v2", "k": 6}
+    with pytest.raises(ValueError, match=f"^{name} is not a grasp-viz checkpoint to resume: no optimizer, step "):
+        read_checkpoint(path, resumable=True)
+    torch.nn.init.constant_(model.cls_head.bias, float("inf"))
+    torch.save(checkpoint_dict(model, AnchorConfig()), path)
+    with pytest.raises(ValueError, match=fr"^{name} has non-finite \(NaN/inf\) weights: cls_head.bias$"):
+        read_checkpoint(path)
+    torch.save([1, 2], path)
+    with pytest.raises(ValueError, match=f"^{name} is not a grasp-viz checkpoint: it holds a list, not a dict$"):
+        read_checkpoint(path)
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        read_checkpoint(tmp_path / "missing.pt")
+
+
+def test_weights_that_do_not_fit_their_model_name_the_file(tmp_path):
+    path = tmp_path / "cut.pt"
+    checkpoint = checkpoint_dict(FCGN("mobilenet_v2"), AnchorConfig())
+    del checkpoint["state_dict"]["reg_head.bias"]
+    torch.save(checkpoint, path)
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))} is not a grasp-viz checkpoint: its weights do "
+                                         "not fit a mobilenet_v2 FCGN with k=6$"):
+        Detector.load(path)

@@ -1,8 +1,10 @@
 import pytest
 import torch
 
+from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
-from grasp_viz.detector import Detector
+from grasp_viz.detector import Detector, checkpoint_dict
+from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.splits import image_folds, object_folds, read_object_map
 from grasp_viz.train import TrainConfig, get_lr, split_ids, train
@@ -76,3 +78,45 @@ def test_a_validation_tie_keeps_the_later_step(tmp_path):
     vals = [h["val"] for h in torch.load(tmp_path / "last.pt", weights_only=True)["history"]]
     assert vals == [0.0, 0.0, 0.0]
     assert torch.load(best, weights_only=True)["step"] == 3
+
+
+def test_best_checkpoint_history_includes_its_own_step(tmp_path):
+    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
+                      progress=False, val_fraction=0.1)
+    history = torch.load(train(cfg), weights_only=True)["history"]
+    assert [h["step"] for h in history] == [1] and "val" in history[0]
+
+
+def diverging_init(tmp_path):
+    """Finite weights whose regression head overflows: the first loss is inf."""
+    model = FCGN("mobilenet_v2")
+    torch.nn.init.constant_(model.reg_head.weight, 1e38)
+    torch.save(checkpoint_dict(model, AnchorConfig()), tmp_path / "huge.pt")
+    return {"init": tmp_path / "huge.pt"}
+
+
+@pytest.mark.parametrize("diverge, why", [
+    (diverging_init, r"the loss is (inf|nan), not finite"),
+    # step 1's loss is finite, its update makes the weights inf before best.pt is saved
+    (lambda tmp_path: {"optimizer": "sgd", "lr": 1e38}, r"\d+ weight tensors are not finite"),
+])
+def test_divergence_stops_training_and_keeps_the_checkpoints(diverge, why, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("best.pt", "last.pt"):  # an earlier run's good checkpoints
+        (out / name).write_bytes(b"good")
+    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=out,
+                      progress=False, val_fraction=0.1, **diverge(tmp_path))
+    with pytest.raises(ValueError, match=f"^training diverged at step 1: {why}"):
+        train(cfg)
+    assert (out / "best.pt").read_bytes() == b"good" and (out / "last.pt").read_bytes() == b"good"
+
+
+@pytest.mark.parametrize("name", ["iterations", "batch_size", "eval_every"])
+def test_counts_below_one_are_refused_up_front(name, tmp_path):
+    # 0 iterations saved no history (IndexError), eval_every=0 divided by zero, batch_size=0 had range() fail
+    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, pretrained=None, out=tmp_path, progress=False)
+    setattr(cfg, name, 0)
+    with pytest.raises(ValueError, match=f"^{name} must be at least 1, not 0$"):
+        train(cfg)
+    assert not (tmp_path / "last.pt").exists()

@@ -329,7 +329,7 @@ class App:
                                 lambda v: self.switch_model(v))
                 h["compare"] = gui.add_markdown("")
                 h["fixed"] = on(gui.add_dropdown("Go to a fixed / broken image", ("-",)),
-                                lambda v: v != "-" and self.jump(cid, v.split()[-1]))
+                                lambda v: v != "-" and self.show(cid, v.split()[-1]))
         with gui.add_folder("Details"):
             h["details"] = gui.add_markdown("Click a rectangle to see its details.")
             h["image"] = gui.add_markdown("")
@@ -380,6 +380,12 @@ class App:
             self.mark(client_id)
         elif image_id:
             tab.client.add_notification("Unknown id", f"{image_id} is not in the current list", auto_close_seconds=4)
+
+    def show(self, client_id: int, image_id: str) -> None:
+        """Go to an image whatever the filter (it becomes "all")."""
+        view = self.tabs[client_id].view
+        view.filter, view.index, view.selected = "all", self.session.index_of[image_id], None
+        self.mark(client_id)
 
     def click(self, client_id: int, pixel: np.ndarray) -> None:
         """Select the rectangle under the pixel, or else choose the cell there."""
@@ -525,9 +531,8 @@ class App:
         tab.reviewing = (queue[0][0], self.session.model, queue[0][1]) if queue else None
         if queue:
             id, anchor, _ = queue[0]
-            tab.view.filter, tab.view.index = "all", self.session.index_of[id]
+            self.show(client_id, id)
             tab.view.selected = ("pred", anchor)
-        self.mark(client_id)
 
     def review_confirm(self, client_id: int) -> None:
         """The reviewed prediction becomes a label; then on to the next one."""

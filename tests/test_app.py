@@ -359,6 +359,12 @@ def test_retrain_from_the_browser_moves_the_progress_bar_and_changes_the_model(t
         assert (tmp_path / "labels" / "models" / "v1" / "last.pt").exists()
         wait_for(lambda: "Retrained → v1" in page.inner_text("body"), what="the result in the page")
         assert "held-out images (object-wise" in tab.handles["compare"].content
+        c = app.comparison
+        assert len(c.ids) == 6 and set(c.ids).isdisjoint(app.session.detector.meta["ids"]["train"])
+        assert tab.handles["fixed"].options == ("-", *(f"fixed {i}" for i in c.fixed()), *(f"broken {i}" for i in c.broken()))
+        tab.view.filter = "successes"
+        app.show(tab.client.client_id, c.ids[-1])  # what picking it in that menu does
+        wait_for(lambda: tab.shown and tab.shown[0] == c.ids[-1], what="the held-out image")
         wait_for(lambda: tab.shown and tab.shown[1] == "v1 (retrained)", what="predictions refreshed")
         app.switch_model("shipped")  # and back to the earlier model
         assert app.session.detector.meta["path"].endswith("initial.pt")

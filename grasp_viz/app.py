@@ -1006,6 +1006,10 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
     from grasp_viz.labels import LabelStore, default_labels_dir
     from grasp_viz.session import open_entries
 
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():  # first: a stop during start-up is clean too
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
     if not logging.getLogger().handlers:  # tracebacks of caught errors go to the server log (stderr)
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     entries = open_entries(dataset)
@@ -1028,13 +1032,11 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
                threading.Thread(target=app.watch, name="retrain-watch", daemon=True)]
     for t in threads:
         t.start()
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
     if ready is not None:
         ready.set()
     stop.wait()
     app.stop()
+    for t in threads:  # an interpreter exiting under a running inference aborts (SIGABRT)
+        t.join(30)
     server.stop()
     print("grasp-viz stopped", flush=True)

@@ -8,6 +8,7 @@ import sys
 from dataclasses import fields
 from pathlib import Path
 
+from grasp_viz import __version__
 from grasp_viz.cornell import CornellFormatError, open_cornell
 from grasp_viz.paths import DEMO_ROOT
 
@@ -140,6 +141,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grasp-viz", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"grasp-viz {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("data", help="summarise a Cornell root: images, rectangles, problems")

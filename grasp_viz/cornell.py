@@ -379,3 +379,7 @@ def list_images(path) -> list[Path]:
     cornell = sorted(path.glob("*" + IMAGE_SUFFIX)) + sorted(path.glob("*/*" + IMAGE_SUFFIX))
     images = cornell or sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     return [check_regular_file(p) for p in images]
+
+
+def is_labelled_root(path) -> bool:  # stub
+    raise NotImplementedError

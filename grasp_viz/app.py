@@ -172,7 +172,9 @@ class App:
         camera = server.initial_camera  # every new tab starts looking down at the first image
         camera.up, camera.position, camera.look_at = (0.0, -1.0, 0.0), (w / 2, h / 2, -CAMERA_DISTANCE), (w / 2, h / 2, 0.0)
         camera.fov, camera.near, camera.far = float(2 * np.arctan(0.575 * h / CAMERA_DISTANCE)), 1.0, 10 * CAMERA_DISTANCE
-        self.retrainer = Retrainer(session.labels.dataset.root, session.labels) if session.labels else None
+        # Retraining improves the embedded model, not another detector's predictions file.
+        self.retrainer = Retrainer(session.labels.dataset.root, session.labels) \
+            if session.labels and session.external is None else None
         self.models = {session.model: session.detector}  # the model menu: name -> the loaded model
         self.comparison: Comparison | None = None  # the last retrain's before / after
         server.on_client_connect(self._connect)
@@ -874,21 +876,27 @@ class App:
             stats, matches, config = matching_stats(gts, grid, view.teach_size, view.teach_k)
             e = explain_gt(gts[view.teach_gt], grid, config)
             paper, iou, iou_matches = iou_vs_paper(gts, grid, model)
-            mined = mined_negatives(s.prediction.scores, s.matches)
+            own = s.prediction.deltas is not None  # the embedded model's outputs (not another detector's)
+            mined = mined_negatives(s.prediction.scores, s.matches) if own else np.zeros(0, int)
             lines = [e.text, "",
                      f"**Matching with k = {config.k}, {config.size:.0f} px**: {stats.positives} positive anchors of "
                      f"{stats.anchors} for {len(gts)} GTs — {stats.ratio:.0f} negatives per positive before mining, "
                      f"{stats.hard_negatives} hard negatives (3N) after."]
             model_anchor = int(s.landed[view.teach_gt])
-            if model_anchor != -1:
+            if not own:
+                lines += ["", "**Decoding and hard negatives** need the embedded model's outputs; the predictions "
+                          "shown come from a predictions file, so only the anchors and the matching (the embedded "
+                          "model's) are drawn here."]
+            elif model_anchor != -1:
                 p = s.prediction
                 decoded, steps = decode_steps(warp_grasps(p.anchors[[model_anchor]], matrix)[0], p.deltas[model_anchor], model.k)
                 lines += ["", f"**Decoding** anchor {model_anchor} with the network's offsets "
                           f"(score {p.scores[model_anchor]:.3f}):", steps]
                 layers["decoded"] = p.grasps[[model_anchor]]
-            lines += ["", f"**Hard negatives** of the current model on this image: {len(mined)} anchors, top scores "
-                      + ", ".join(f"{s.prediction.scores[i]:.2f}" for i in mined[:5]),
-                      "", f"**IoU ≥ 0.5 with horizontal {model.size:.0f} px anchors** gives a positive to "
+            if own:
+                lines += ["", f"**Hard negatives** of the current model on this image: {len(mined)} anchors, top scores "
+                          + ", ".join(f"{s.prediction.scores[i]:.2f}" for i in mined[:5])]
+            lines += ["", f"**IoU ≥ 0.5 with horizontal {model.size:.0f} px anchors** gives a positive to "
                       f"{int(iou.sum())} of {len(gts)} GTs ({_indices(iou)}); the paper's rule to {int(paper.sum())} "
                       f"({_indices(paper)}; the others share an anchor with a nearer GT). A thin grasp that is "
                       "turned overlaps no square anchor by half: only the angle-aware rule matches it."]
@@ -900,7 +908,7 @@ class App:
             if e.anchor != -1:
                 layers["matched"] = _to_image(config.anchors(grid)[[e.anchor]].double().numpy(), matrix)
             layers["gt"] = entry.pos[[view.teach_gt]]
-            layers["mined"] = s.prediction.anchors[mined]
+            layers["mined"] = s.anchors[mined]
             horizontal = AnchorConfig(stride=model.stride, size=model.size, angles=(0.0,)).anchors(grid).double().numpy()
             layers["iou"] = _to_image(horizontal[iou_matches != -1], matrix)
         for name, grasps in layers.items():
@@ -939,15 +947,15 @@ class App:
         rects("crop", _to_image(crop, matrix), LAYERS["crop"][1], "crop" in layers)
         lines("grid", grid_segments(matrix, p.grid, stride) if "grid" in layers else [], LAYERS["grid"][1],
               "grid" in layers, 1.0)
-        rects("anchors", p.anchors, LAYERS["anchors"][1], "anchors" in layers, 1.0)
+        rects("anchors", s.anchors, LAYERS["anchors"][1], "anchors" in layers, 1.0)
         k = session.detector.anchors.k
         cell = view.cell if view.cell is not None else (h // 2) * w + w // 2
-        rects("cell_anchors", p.anchors[cell * k:(cell + 1) * k], LAYERS["cell_anchors"][1], "cell_anchors" in layers)
+        rects("cell_anchors", s.anchors[cell * k:(cell + 1) * k], LAYERS["cell_anchors"][1], "cell_anchors" in layers)
         positive = np.nonzero(s.matches >= 0)[0]
-        rects("matched", p.anchors[positive], LAYERS["matched"][1], "matched" in layers and labelled, 3.0)
+        rects("matched", s.anchors[positive], LAYERS["matched"][1], "matched" in layers and labelled, 3.0)
         links = np.zeros((0, 2, 3), np.float32)
         if "matched" in layers and labelled and len(positive):
-            a, g = p.anchors[positive, :2], entry.pos[s.matches[positive], :2]
+            a, g = s.anchors[positive, :2], entry.pos[s.matches[positive], :2]
             links = np.stack([np.c_[a, np.full(len(a), OVERLAY_Z)], np.c_[g, np.full(len(g), OVERLAY_Z)]], 1)
         lines("links", links.astype(np.float32), LAYERS["matched"][1], len(links) > 0, 1.0)
 
@@ -955,7 +963,7 @@ class App:
         ok = s.correct(view.jaccard_threshold, view.angle_threshold)[shown] if labelled else np.zeros(len(shown), bool)
         rects("pred_ok", p.grasps[shown[ok]], LAYERS["predictions"][1], len(shown) > 0)
         rects("pred_wrong", p.grasps[shown[~ok]], WRONG if labelled else LAYERS["predictions"][1], len(shown) > 0)
-        top1 = shown[:1] if len(shown) and shown[0] == s.order[0] else shown[:0]
+        top1 = shown[:1] if len(shown) and shown[0] == s.top1 else shown[:0]
         rects("top1", p.grasps[top1], TOP1, len(top1) > 0, 4.0)
         if len(shown):
             tab.drawn["pred"] = (p.grasps[shown], shown)
@@ -997,9 +1005,11 @@ def _to_image(grasps: np.ndarray, matrix: np.ndarray) -> np.ndarray:
 
 
 def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, full_image: bool = False,
-          labels=None, ready: threading.Event | None = None, stop: threading.Event | None = None) -> None:
+          labels=None, predictions=None, ready: threading.Event | None = None,
+          stop: threading.Event | None = None) -> None:
     """Run the tool until Ctrl-C / SIGTERM (or ``stop`` is set). A labelled Cornell root gets
-    a label store in ``labels`` (default: ``labels.default_labels_dir``)."""
+    a label store in ``labels`` (default: ``labels.default_labels_dir``). With ``predictions``
+    (a file as ``predict`` writes it) another detector's grasps are shown and scored."""
     import signal
 
     from grasp_viz.cornell import open_cornell
@@ -1020,7 +1030,14 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
     detector = Detector.load(checkpoint)
     name = "shipped" if checkpoint is None or Path(checkpoint).resolve() == DEFAULT_CHECKPOINT.resolve() \
         else Path(checkpoint).name
-    session = Session(entries, detector, full_image=full_image, labels=store, model=name)
+    external = None
+    if predictions is not None:
+        from grasp_viz.predictions import coverage, load_predictions, matched
+
+        external = load_predictions(predictions)
+        print(coverage(*matched(external, [e.image_path.name for e in entries], predictions), len(entries)))
+        name = f"predictions {Path(predictions).name}"
+    session = Session(entries, detector, full_image=full_image, labels=store, model=name, predictions=external)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     real = server.get_port()
     if real != port:

@@ -71,16 +71,25 @@ def cmd_tune(args: argparse.Namespace) -> None:
 def cmd_eval(args: argparse.Namespace) -> None:
     from grasp_viz.data import cornell_items
     from grasp_viz.detector import Detector
-    from grasp_viz.evaluate import evaluate_items
+    from grasp_viz.evaluate import evaluate_items, evaluate_predictions
+    from grasp_viz.predictions import coverage, load_predictions, matched
     from grasp_viz.train import TrainConfig, split_ids
 
-    detector = Detector.load(args.checkpoint)
     dataset = open_cornell(args.dataset)
     ids = dataset.ids
     if args.fold is not None:
         cfg = TrainConfig(dataset=args.dataset, split=args.split, fold=args.fold, folds=args.folds,
                           objects=args.objects, seed=args.seed, val_fraction=0)
         ids = split_ids(cfg, ids)[2]
+    if args.predictions is not None:  # another detector's: no network runs
+        predictions = load_predictions(args.predictions)
+        names = [dataset[i].image_path.name for i in ids]
+        print(f"grasp-viz eval: {coverage(*matched(predictions, names, args.predictions), len(names))}",
+              file=sys.stderr)
+        result = evaluate_predictions(cornell_items(dataset, ids), predictions, names)
+        print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
+        return
+    detector = Detector.load(args.checkpoint)
     config = detector.meta.get("config", {})
     here = Path(args.dataset).resolve()
     seen = set()
@@ -130,7 +139,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> None:
     from grasp_viz.app import serve
 
-    serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels)
+    serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels, args.predictions)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -210,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="score a checkpoint with the rectangle metric (Tables I and II)")
     split_options(p)
     p.add_argument("--checkpoint", type=Path, help="default: the shipped model in model/")
+    p.add_argument("--predictions", type=Path, metavar="FILE",
+                   help="score another detector's predictions (the JSON that predict writes) instead of a model")
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(run=cmd_eval)
@@ -231,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
     p.add_argument("--labels", type=Path, help="where label corrections are saved "
                    "(default: $XDG_DATA_HOME/grasp-viz/labels/<dataset>-<hash>, never the dataset)")
+    p.add_argument("--predictions", type=Path, metavar="FILE",
+                   help="show another detector's predictions (the JSON that predict writes) instead of the model's")
     p.set_defaults(run=cmd_serve)
 
     p = sub.add_parser("bench", help="speed figures: medians and ratios measured side by side")

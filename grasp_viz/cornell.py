@@ -4,6 +4,8 @@ Layout. A root holds folders ``01`` ... ``10`` with ``pcdXXXXr.png``, ``pcdXXXXc
 ``pcdXXXXcneg.txt`` (the original layout), or holds those files directly (a flat copy, such
 as the demo set); both are found, and may be mixed. A sample's id is the image name without
 ``r.png`` (``pcd0100``). ``cpos`` is required, ``cneg`` optional (missing = no negatives).
+A root in the Jacquard dataset's layout is read too (``grasp_viz.jacquard``), into the same
+samples; a root holding files of both is an error.
 
 Label files. Four lines ``x y`` per rectangle, one corner per line in the order
 ``p0 p1 p2 p3`` (p0->p1 the opening edge), projected with ``geometry.corners_to_grasps``;
@@ -68,6 +70,7 @@ class Summary:
     """What ``open_cornell`` found. Counts cover the samples that were kept."""
 
     root: Path
+    format: str = "Cornell"  # or "Jacquard": the layout the root was read in
     images: int = 0
     pos_rectangles: int = 0  # as in the files, dropped ones included
     pos_valid: int = 0
@@ -81,13 +84,14 @@ class Summary:
 
     def report(self) -> str:
         """Human-readable multi-line text, as printed by ``grasp-viz data PATH``."""
+        nan = "NaN corners" if self.format == "Cornell" else "NaN values"  # Jacquard: x;y;theta;w;h
         lines = [
-            f"Cornell data at {self.root}",
+            f"{self.format} data at {self.root}",
             f"  images: {self.images} ({len(self.skipped)} skipped)",
             f"  positive rectangles: {self.pos_rectangles} "
-            f"({self.pos_valid} valid, {self.pos_dropped} dropped for NaN corners)",
+            f"({self.pos_valid} valid, {self.pos_dropped} dropped for {nan})",
             f"  negative rectangles: {self.neg_rectangles} "
-            f"({self.neg_valid} valid, {self.neg_dropped} dropped for NaN corners)",
+            f"({self.neg_valid} valid, {self.neg_dropped} dropped for {nan})",
             f"  empty label files: {len(self.empty_files)}",
             *(f"    {p}" for p in self.empty_files),
             f"  warnings: {len(self.warnings)}",
@@ -136,7 +140,7 @@ def _read_labels(path: Path, image_size) -> _Labels:
         if len(tokens) != 2:
             raise CornellFormatError(
                 path, number, f"expected 2 numbers 'x y', got {line.strip()!r}")
-        points.append([_coordinate(path, number, t) for t in tokens])
+        points.append([_number(path, number, t) for t in tokens])
         numbers.append(number)
     if len(points) % 4:
         start = numbers[len(points) - len(points) % 4]
@@ -161,13 +165,15 @@ def _read_labels(path: Path, image_size) -> _Labels:
     return _Labels(path, grasps[~has_nan], dropped, len(corners))
 
 
-def _coordinate(path: Path, number: int, token: str) -> float:
+def _number(path: Path, number: int, token: str, what: str = "coordinate") -> float:
+    """``token`` as a float, NaN included (the caller drops its rectangle); an infinite
+    ``what`` or a token that is no number is an error at line ``number``."""
     try:
         value = float(token)
     except ValueError:
         raise CornellFormatError(path, number, f"not a number: {token!r}") from None
     if math.isinf(value):
-        raise CornellFormatError(path, number, f"infinite coordinate: {token!r}")
+        raise CornellFormatError(path, number, f"infinite {what}: {token!r}")
     return value
 
 
@@ -193,13 +199,19 @@ def write_rectangles(path, grasps) -> None:
     so ``read_rectangles`` gives the grasps back within 1e-3. The file is replaced
     atomically: a reader never sees half of it.
     """
+    corners = grasps_to_corners(_writable(grasps)).reshape(-1, 2)  # (4N, 2)
+    atomic_write_text(path, "".join(f"{x:.3f} {y:.3f}\n" for x, y in corners))
+
+
+def _writable(grasps) -> np.ndarray:
+    """``grasps`` as ``(N, 5)`` float64 if a label file can hold them and be read back
+    (finite, w and h at least ``MIN_SIDE``), else ``ValueError``."""
     grasps = np.asarray(grasps, dtype=np.float64)
     if grasps.ndim != 2 or grasps.shape[1] != 5:
         raise ValueError(f"grasps must be (N, 5), got {grasps.shape}")
     if not np.isfinite(grasps).all() or (grasps[:, 2:4] < MIN_SIDE).any():
         raise ValueError("grasps must be finite with w, h > 0, or they cannot be read back")
-    corners = grasps_to_corners(grasps).reshape(-1, 2)  # (4N, 2)
-    atomic_write_text(path, "".join(f"{x:.3f} {y:.3f}\n" for x, y in corners))
+    return grasps
 
 
 def atomic_write_text(path, text: str) -> None:
@@ -246,24 +258,30 @@ class CornellDataset:
 
 
 def open_cornell(root, strict: bool = True, decode_images: bool = False) -> CornellDataset:
-    """Find and read every sample under ``root`` (flat, one folder level down, or both).
+    """Find and read every sample under ``root``: a Cornell root (flat, one folder level
+    down, or both) or a Jacquard root (``grasp_viz.jacquard``), told apart by their files.
 
     Args:
         root: the dataset folder.
         strict: raise on the first malformed sample; with ``False`` skip it and record
             the error text in ``summary.skipped`` / ``summary.warnings``. Layout errors
-            (no images, a duplicate id) raise in both modes.
+            (no images, a duplicate id, Cornell and Jacquard files in one root) raise in
+            both modes.
         decode_images: decode every image now, to find corrupt files up front (slow);
             otherwise only the PNG headers are read, for the image sizes.
     Raises:
         CornellFormatError: see above.
     """
+    from grasp_viz import jacquard  # here, not at the top: jacquard imports this module
+
     root = Path(root)
-    summary = Summary(root=root)
+    format = _format(root)
+    summary = Summary(root=root, format=format)
     samples = {}
-    for id, image_path in _find_images(root).items():
+    images = jacquard.find_images(root) if format == "Jacquard" else _find_images(root)
+    for id, image_path in images.items():
         try:
-            sample, pos, neg = _read_sample(id, image_path, decode_images)
+            sample, pos, neg = _read_sample(id, image_path, decode_images, format)
         except CornellFormatError as error:
             if strict:
                 raise
@@ -283,35 +301,58 @@ def open_cornell(root, strict: bool = True, decode_images: bool = False) -> Corn
     return CornellDataset(root, samples, summary)
 
 
-def _find_images(root: Path) -> dict[str, Path]:
-    """Image path by id, sorted by id, from ``root`` and its immediate subfolders."""
+def _format(root: Path) -> str:
+    """``"Cornell"`` or ``"Jacquard"``: which dataset's files ``root`` holds (Cornell when it
+    holds neither, so that the error then names Cornell's files)."""
+    from grasp_viz import jacquard
+
     if not root.is_dir():
         raise CornellFormatError(root, None, "not a folder")
+    cornell = next((p for folder in _folders(root) for suffix in (IMAGE_SUFFIX, POS_SUFFIX)
+                    for p in folder.glob("*" + suffix)), None)
+    other = jacquard.first_file(root)
+    if cornell and other:
+        raise CornellFormatError(root, None, f"holds both Cornell ({cornell}) and Jacquard ({other}) "
+                                 "files; point at one dataset's folder")
+    return "Jacquard" if other else "Cornell"
+
+
+def _folders(root: Path) -> list[Path]:
+    """Where a Cornell root keeps its files: ``root`` and its immediate subfolders."""
     # A full Cornell download also has backgrounds/ (pcdbXXXXr.png), which holds no samples.
-    folders = [root, *sorted(p for p in root.iterdir() if p.is_dir() and p.name != BACKGROUNDS)]
+    return [root, *sorted(p for p in root.iterdir() if p.is_dir() and p.name != BACKGROUNDS)]
+
+
+def _find_images(root: Path) -> dict[str, Path]:
+    """Image path by id, sorted by id, from ``root`` and its immediate subfolders."""
     found = {}
-    for folder in folders:
+    for folder in _folders(root):
         for image in sorted(folder.glob("*" + IMAGE_SUFFIX)):
             id = image.name[:-len(IMAGE_SUFFIX)]
             if id in found:
                 raise CornellFormatError(image, None, f"duplicate id {id}, also {found[id]}")
             found[id] = image
     if not found:
-        raise CornellFormatError(
-            root, None, f"no *{IMAGE_SUFFIX} images here or in its immediate subfolders")
+        raise CornellFormatError(root, None, f"no *{IMAGE_SUFFIX} images here or in its immediate subfolders "
+                                 "(Cornell), nor *_RGB.png below it (Jacquard)")
     return dict(sorted(found.items()))
 
 
-def _read_sample(id: str, image_path: Path, decode: bool) -> tuple[Sample, _Labels, _Labels]:
+def _read_sample(id: str, image_path: Path, decode: bool, format: str) -> tuple[Sample, _Labels, _Labels]:
     """One image's sample, with its positive and negative label files as read."""
-    pos_path = image_path.with_name(id + POS_SUFFIX)
-    neg_path = image_path.with_name(id + NEG_SUFFIX)
+    from grasp_viz import jacquard
+
+    if format == "Jacquard":
+        (pos_path, neg_path), read = jacquard.label_paths(image_path, id), jacquard.read_labels
+    else:
+        pos_path, neg_path = image_path.with_name(id + POS_SUFFIX), image_path.with_name(id + NEG_SUFFIX)
+        read = _read_labels
     if not pos_path.is_file():
         raise CornellFormatError(image_path, None, f"its label file {pos_path.name} is missing")
     # (H, W, 3)[1::-1] is (W, H), the order of PIL's size and of read_rectangles.
     size = load_image(image_path).shape[1::-1] if decode else _header_size(image_path)
-    pos = _read_labels(pos_path, size)
-    if neg_path.is_file():
+    pos = read(pos_path, size)
+    if format == "Cornell" and neg_path.is_file():  # Jacquard has no negatives
         neg = _read_labels(neg_path, size)
     else:
         neg = _Labels(None, np.empty((0, 5)), [], 0)
@@ -369,17 +410,28 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 def list_images(path) -> list[Path]:
     """The images a path names: a file itself; a Cornell root's ``*r.png`` (there and one
-    folder down); otherwise the image files in the folder. Each is a regular file (checked
-    now, so that a named pipe is an error up front, not a blocked read later)."""
+    folder down); a Jacquard root's ``*_RGB.png`` (not its masks); otherwise the image files
+    in the folder. Each is a regular file (checked now, so that a named pipe is an error up
+    front, not a blocked read later)."""
+    from grasp_viz import jacquard
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such file or folder: {path}")
     if not path.is_dir():
         return [check_regular_file(path)]
     cornell = sorted(path.glob("*" + IMAGE_SUFFIX)) + sorted(path.glob("*/*" + IMAGE_SUFFIX))
-    images = cornell or sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images = cornell or jacquard.rgb_images(path) or sorted(
+        p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     return [check_regular_file(p) for p in images]
 
 
-def is_labelled_root(path) -> bool:  # stub
-    raise NotImplementedError
+def is_labelled_root(path) -> bool:
+    """Whether ``path`` is a folder of labelled images, as ``open_cornell`` reads it: Cornell
+    ``*cpos.txt`` there or one folder down, or Jacquard ``*_grasps.txt`` anywhere below it
+    (hidden folders left out). Each search stops at its first match."""
+    from grasp_viz import jacquard
+
+    path = Path(path)
+    return path.is_dir() and (any(path.glob("*" + POS_SUFFIX)) or any(path.glob("*/*" + POS_SUFFIX))
+                              or jacquard.first_file(path, (jacquard.GRASPS_SUFFIX,)) is not None)

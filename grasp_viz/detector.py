@@ -11,6 +11,7 @@ There is no NMS for Cornell's top-1 protocol.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -53,12 +54,15 @@ def input_transform(image_size: tuple[int, int], full_image: bool = False) -> np
 
 @dataclass(frozen=True)
 class Prediction:
-    """Every anchor's decoded grasp for one image, in original-image pixels (A anchors)."""
+    """Every anchor's decoded grasp for one image, in original-image pixels (A anchors).
+
+    Predictions of another detector (``predictions.py``) have no anchors or offsets: there
+    ``anchors`` and ``deltas`` are ``None``, ``inside`` is all true and A is their number."""
 
     grasps: np.ndarray  # (A, 5)
     scores: np.ndarray  # (A,) P(graspable)
-    anchors: np.ndarray  # (A, 5) the anchor each grasp was decoded from, image pixels
-    deltas: np.ndarray  # (A, 5) the raw offsets (tx, ty, tw, th, t_theta)
+    anchors: np.ndarray | None  # (A, 5) the anchor each grasp was decoded from, image pixels
+    deltas: np.ndarray | None  # (A, 5) the raw offsets (tx, ty, tw, th, t_theta)
     inside: np.ndarray  # (A,) bool: all four corners inside the network input
     grid: tuple[int, int]  # (H, W) cells of the feature map the anchors sit on
 
@@ -93,6 +97,16 @@ class Detector:
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer")}
         meta["path"] = str(path)
         return cls(model, anchors, meta)
+
+    def anchor_boxes(self, image_size: tuple[int, int], full_image: bool = False) -> tuple[np.ndarray, tuple[int, int]]:
+        """``(A, 5)`` this model's anchors in the pixels of an ``(H, W)`` image, and their
+        grid: the geometry ``predict`` decodes from, without running the network (for the
+        anchor and matching layers beside another detector's predictions). The grid is the
+        input over the stride, rounded up, as the backbone's strided convolutions give it."""
+        h, w = image_size if full_image else (OUT_SIZE, OUT_SIZE)
+        grid = (math.ceil(h / self.anchors.stride), math.ceil(w / self.anchors.stride))
+        anchors = self.anchors.anchors(grid).double().numpy()
+        return warp_grasps(anchors, invert(input_transform(image_size, full_image))), grid
 
     @torch.inference_mode()
     def predict(self, image: np.ndarray, full_image: bool = False) -> Prediction:

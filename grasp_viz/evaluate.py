@@ -13,6 +13,7 @@ import numpy as np
 from grasp_viz.data import Item
 from grasp_viz.detector import Detector
 from grasp_viz.metric import Overlap, accuracy, paper_tables, top1_overlaps
+from grasp_viz.predictions import Predictions
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,8 @@ class Evaluation:
             "table_ii_angle_at_25pct": {f"{a:g}": v for a, v in tables["angle"].items()},
             "failures": self.failures(),
             "per_image": [
-                {"id": i, "correct": bool(ok), "score": float(s), "top1": t.tolist(),
+                {"id": i, "correct": bool(ok), "score": float(s) if np.isfinite(s) else None,  # None: no prediction
+                 "top1": t.tolist() if np.isfinite(t).all() else None,
                  "best_jaccard": float(o.jaccard.max()) if o.jaccard.size else 0.0}
                 for i, ok, s, t, o in zip(self.ids, self.correct(), self.scores, self.top1, self.overlaps)
             ],
@@ -78,5 +80,23 @@ def evaluate_items(detector: Detector, items: list[Item], full_image: bool = Fal
         ids=[item.id for item in items],
         top1=np.array(top1).reshape(-1, 5),
         scores=np.array(scores),
+        overlaps=top1_overlaps(top1, [item.grasps for item in items]),
+    )
+
+
+def evaluate_predictions(items: list[Item], predictions: dict[str, Predictions], names: list[str]) -> Evaluation:
+    """The same scoring for another detector's predictions (``predictions.load_predictions``,
+    by image file name ``names[i]`` of ``items[i]``): the top-1 is the best-scoring grasp; an
+    image without predictions fails (its top-1 and score are NaN)."""
+    top1, scores = [], []
+    for name in names:
+        p = predictions.get(name)
+        best = None if p is None or len(p.scores) == 0 else int(np.argmax(p.scores))
+        top1.append(None if best is None else p.grasps[best])
+        scores.append(np.nan if best is None else p.scores[best])
+    return Evaluation(
+        ids=[item.id for item in items],
+        top1=np.array([np.full(5, np.nan) if t is None else t for t in top1]).reshape(-1, 5),
+        scores=np.array(scores, float),
         overlaps=top1_overlaps(top1, [item.grasps for item in items]),
     )

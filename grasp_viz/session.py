@@ -20,6 +20,7 @@ from grasp_viz.detector import Detector, Prediction, input_transform
 from grasp_viz.geometry import angle_difference, jaccard
 from grasp_viz.labels import Label, LabelStore
 from grasp_viz.matching import assign, match
+from grasp_viz.predictions import Predictions
 
 @dataclass(frozen=True)
 class Entry:
@@ -44,23 +45,33 @@ def open_entries(path) -> list[Entry]:
 
 @dataclass(frozen=True)
 class Scored:
-    """One image's inference with everything the views derive from it (A anchors, G GTs)."""
+    """One image's predictions with everything the views derive from them (P predictions,
+    A anchors of the embedded model, G GTs). For the embedded model P = A, one per anchor."""
 
     prediction: Prediction
-    order: np.ndarray  # (A,) candidates, inside-the-input first, by score
-    jaccard: np.ndarray  # (A, G) every prediction against every GT (0 columns: no labels)
-    angle: np.ndarray  # (A, G) their angle differences, deg
+    order: np.ndarray  # (P,) candidates, inside-the-input first, by score
+    jaccard: np.ndarray  # (P, G) every prediction against every GT (0 columns: no labels)
+    angle: np.ndarray  # (P, G) their angle differences, deg
+    anchors: np.ndarray  # (A, 5) the embedded model's anchors, image pixels
     matches: np.ndarray  # (A,) the paper's matching: GT index per anchor, or UNMATCHED
     landed: np.ndarray  # (G,) the anchor each GT's centre and angle fall on, or UNMATCHED
 
     def correct(self, jaccard_threshold: float, angle_threshold: float) -> np.ndarray:
-        """``(A,)`` bool: the rectangle metric for every prediction."""
+        """``(P,)`` bool: the rectangle metric for every prediction."""
         return ((self.jaccard > jaccard_threshold) & (self.angle < angle_threshold)).any(axis=1)
+
+    @property
+    def top1(self) -> int | None:
+        """The top-1 prediction's index; ``None`` when there is none (then the image fails)."""
+        return int(self.order[0]) if len(self.order) else None
 
 
 def score(detector: Detector, prediction: Prediction, image_size, gts: np.ndarray | None, full_image: bool) -> Scored:
-    """Compare every candidate of one inference with the GTs, and match the GTs to anchors."""
+    """Compare every candidate with the GTs, and match the GTs to the embedded model's anchors."""
     gts = np.zeros((0, 5)) if gts is None else gts
+    anchors = prediction.anchors
+    if anchors is None:  # another detector's: the anchor layers are the embedded model's
+        anchors, _ = detector.anchor_boxes(image_size, full_image)
     # The GTs where the network sees them, for the matching (as in training).
     net_gts = torch.from_numpy(warp_grasps(gts, input_transform(image_size, full_image))).float()
     return Scored(
@@ -68,9 +79,18 @@ def score(detector: Detector, prediction: Prediction, image_size, gts: np.ndarra
         order=prediction.order(),
         jaccard=jaccard(prediction.grasps, gts),
         angle=angle_difference(prediction.grasps[:, None, 4], gts[None, :, 4]),
+        anchors=anchors,
         matches=match(net_gts, prediction.grid, detector.anchors).numpy(),
         landed=assign(net_gts, prediction.grid, detector.anchors).numpy(),
     )
+
+
+def external_prediction(detector: Detector, predictions: Predictions | None, image_size, full_image: bool) -> Prediction:
+    """Another detector's grasps of one image as a ``Prediction`` (none: an empty one)."""
+    grasps = np.zeros((0, 5)) if predictions is None else predictions.grasps
+    scores = np.zeros(0) if predictions is None else predictions.scores
+    _, grid = detector.anchor_boxes(image_size, full_image)
+    return Prediction(grasps, scores, None, None, np.ones(len(grasps), bool), grid)
 
 
 class Session:
@@ -82,7 +102,8 @@ class Session:
     and skipped by the scorer; the rest keeps working."""
 
     def __init__(self, entries: list[Entry], detector: Detector, full_image: bool = False,
-                 labels: LabelStore | None = None, model: str = "shipped"):
+                 labels: LabelStore | None = None, model: str = "shipped",
+                 predictions: dict[str, Predictions] | None = None):
         if not entries:
             raise ValueError("nothing to show: no images")
         self.entries = entries
@@ -92,6 +113,9 @@ class Session:
         self.full_image = full_image
         self.labels = labels
         self.failed: dict[str, str] = {}  # id -> why its image cannot be read
+        # Another detector's predictions by image file name: shown and scored instead of the
+        # embedded model's, which then only gives the anchor and matching layers.
+        self.external = predictions
         self._predictions: dict[tuple[str, str], Prediction] = {}
         self._cache: dict[tuple[str, str, int], Scored] = {}
         self._images: dict[str, np.ndarray] = {}
@@ -149,7 +173,10 @@ class Session:
             if key not in self._cache:
                 image = self.image(id)
                 if (id, self.model) not in self._predictions:
-                    self._predictions[(id, self.model)] = self.detector.predict(image, self.full_image)
+                    self._predictions[(id, self.model)] = (
+                        self.detector.predict(image, self.full_image) if self.external is None else external_prediction(
+                            self.detector, self.external.get(self.entries[self.index_of[id]].image_path.name),
+                            image.shape[:2], self.full_image))
                 self._cache[key] = score(self.detector, self._predictions[(id, self.model)], image.shape[:2],
                                          self.entry(id).pos, self.full_image)
             return self._cache[key]

@@ -2,7 +2,8 @@
 
 Image-wise folds put every image in a random fold; object-wise folds keep all images of one
 physical object in the same fold, so a model is tested on objects it has never seen (the
-two protocols of Lenz et al. 2015). Both are deterministic per seed and independent of the
+two protocols of Lenz et al. 2015). The image -> object map comes from a ``z.txt``-style
+file, or, for a Jacquard root, from its ids (``<n>_<object>``), which need no file. Both are deterministic per seed and independent of the
 order in which ids are given.
 
 Split file: one line ``<image id> <fold>`` per image (fold 0-based), ``#`` comment lines
@@ -19,13 +20,15 @@ import random
 import re
 from pathlib import Path
 
+from grasp_viz import jacquard
 from grasp_viz.cornell import CornellFormatError, atomic_write_text
 
 _IMAGE_ID = re.compile(r"(?:pcd)?(\d+)")  # pcd0100, 0100 and 100 are the same image
 
 
 def read_object_map(path) -> dict[str, str]:
-    """Image id -> object id from a Cornell ``z.txt``-style file.
+    """Image id -> object id from a Cornell ``z.txt``-style file, or from a Jacquard root
+    (a folder, as ``find_object_map`` gives it), whose ids ``<n>_<object>`` name the object.
 
     Each line is ``image_id object_id [category ...]``, whitespace separated; ``#`` starts a
     comment. Image ids ``pcd0100``, ``0100`` and ``100`` all become ``pcd0100``. Repeated
@@ -33,9 +36,12 @@ def read_object_map(path) -> dict[str, str]:
 
     Raises:
         CornellFormatError: a line with fewer than 2 fields, an id that is not an image id,
-            or an image mapped to two different objects.
+            or an image mapped to two different objects; a folder with no Jacquard images,
+            or one whose id is not ``<n>_<object>``.
     """
     path = Path(path)
+    if path.is_dir():
+        return jacquard.object_map(path)
     object_of, line_of = {}, {}
     for number, line in enumerate(path.read_text(encoding="utf-8").split("\n"), 1):
         fields = line.split("#", 1)[0].split()
@@ -166,13 +172,20 @@ def read_split(path) -> list[list[str]]:
 
 
 def find_object_map(root) -> Path:
-    """The object map shipped with a dataset root: ``objects*.txt``, else ``z.txt``, else
-    ``processedData/z.txt`` (where the original Cornell download keeps it)."""
+    """Where a dataset root's object map is, for ``read_object_map``: ``objects*.txt``, else
+    ``z.txt``, else ``processedData/z.txt`` (where the original Cornell download keeps it),
+    else, for a Jacquard root, the root itself (its ids carry their objects).
+
+    Raises:
+        FileNotFoundError: none of these.
+    """
     root = Path(root)
     candidates = [*sorted(root.glob("objects*.txt")),
                   root / "z.txt", root / "processedData" / "z.txt"]
     found = [path for path in candidates if path.is_file()]
-    if not found:
-        raise FileNotFoundError(
-            f"no object map (objects*.txt or z.txt) in {root}; pass one with --objects")
-    return found[0]
+    if found:
+        return found[0]
+    if jacquard.first_file(root, (jacquard.RGB_SUFFIX,)) is not None:
+        return root
+    raise FileNotFoundError(
+        f"no object map (objects*.txt or z.txt) in {root}; pass one with --objects")

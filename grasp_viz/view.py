@@ -74,10 +74,14 @@ def shown_predictions(s: Scored, view: View) -> np.ndarray:
     return order[:view.top_k]
 
 
-def top1_correct(s: Scored, view: View) -> bool:
-    if s.jaccard.shape[1] == 0:
+def top1_correct(s: Scored, view: View, jaccard_threshold: float | None = None, angle_threshold: float | None = None) -> bool:
+    """The rectangle metric for the top-1 at the view's thresholds (or those given); an
+    image without labels or without any prediction fails."""
+    if s.jaccard.shape[1] == 0 or s.top1 is None:
         return False
-    return bool(s.correct(view.jaccard_threshold, view.angle_threshold)[s.order[0]])
+    j = view.jaccard_threshold if jaccard_threshold is None else jaccard_threshold
+    a = view.angle_threshold if angle_threshold is None else angle_threshold
+    return bool(s.correct(j, a)[s.top1])
 
 
 def cell_of_point(point, grid: tuple[int, int], matrix: np.ndarray, stride: int) -> int | None:
@@ -118,9 +122,13 @@ def details(s: Scored, entry: Entry, selected: tuple[str, int] | None) -> str:
     kind, i = selected
     p = s.prediction
     if kind == "pred":
-        lines = [f"**Prediction** (anchor {i})", f"- score {p.scores[i]:.3f}", f"- grasp (x, y, w, h, θ) {fmt_grasp(p.grasps[i])}",
-                 f"- anchor {fmt_grasp(p.anchors[i])}",
-                 "- offsets (tx, ty, tw, th, tθ) (" + ", ".join(f"{v:.3f}" for v in p.deltas[i]) + ")"]
+        if p.anchors is None:  # another detector's: no anchor behind it
+            lines = [f"**Prediction** {i} (from the predictions file)", f"- score {p.scores[i]:.3f}",
+                     f"- grasp (x, y, w, h, θ) {fmt_grasp(p.grasps[i])}"]
+        else:
+            lines = [f"**Prediction** (anchor {i})", f"- score {p.scores[i]:.3f}",
+                     f"- grasp (x, y, w, h, θ) {fmt_grasp(p.grasps[i])}", f"- anchor {fmt_grasp(p.anchors[i])}",
+                     "- offsets (tx, ty, tw, th, tθ) (" + ", ".join(f"{v:.3f}" for v in p.deltas[i]) + ")"]
         if s.jaccard.shape[1]:
             j = int(np.argmax(s.jaccard[i]))
             lines += [f"- best Jaccard {s.jaccard[i, j]:.3f} (GT {j}), smallest angle difference {s.angle[i].min():.1f}°"]
@@ -140,8 +148,10 @@ def image_summary(s: Scored, entry: Entry, view: View) -> str:
     lines = [f"**{entry.id}**", f"- predictions shown: {len(shown)} (score ≥ {view.score_threshold:.2f}, top {view.top_k})"]
     if entry.pos is None:
         return "\n".join(lines + ["- no labels: predictions only"])
-    top = s.order[0]
+    top = s.top1
     lines.insert(1, f"- GTs: {len(entry.pos)} positive, {len(entry.neg)} negative")
+    if top is None:
+        return "\n".join(lines + ["- top-1: WRONG (no prediction)"])
     best = s.jaccard[top].max() if s.jaccard.shape[1] else 0.0
     lines.append(f"- top-1: {'correct' if top1_correct(s, view) else 'WRONG'} (score {s.prediction.scores[top]:.3f}, best Jaccard {best:.3f})")
     return "\n".join(lines)
@@ -159,7 +169,7 @@ def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View,
     top = [scored[e.id] for e in done]
 
     def accuracy(j, a):
-        return float(np.mean([s.correct(j, a)[s.order[0]] if s.jaccard.shape[1] else False for s in top]))
+        return float(np.mean([top1_correct(s, view, j, a) for s in top]))
 
     row = " ".join(f"{100 * accuracy(j, view.angle_threshold):.1f}" for j in TABLE_I_JACCARDS)
     col = " ".join(f"{100 * accuracy(view.jaccard_threshold, a):.1f}" for a in (30.0, 25.0, 20.0, 15.0, 10.0))
@@ -171,8 +181,8 @@ def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View,
         f"- Table II (Jaccard > {view.jaccard_threshold:.2f}), angle < 30/25/20/15/10°: {col}",
     ])
     thresholds = np.linspace(0.1, 0.6, 11)
-    ok = np.array([s.correct(view.jaccard_threshold, view.angle_threshold)[s.order[0]] for s in top])
-    scores = np.array([s.prediction.scores[s.order[0]] for s in top])
+    ok = np.array([top1_correct(s, view) for s in top])
+    scores = np.array([s.prediction.scores[s.top1] if s.top1 is not None else 0.0 for s in top])
     bins = np.linspace(0, 1, 11)
     plots = {
         "jaccard": (thresholds, np.array([100 * accuracy(j, view.angle_threshold) for j in thresholds])),

@@ -8,6 +8,7 @@ from PIL import Image
 from grasp_viz.cornell import (
     CornellFormatError,
     atomic_write_text,
+    is_labelled_root,
     list_images,
     load_image,
     open_cornell,
@@ -205,7 +206,7 @@ def test_summary_counts_drops_and_empty_files(tmp_path):
         f"{tmp_path / 'pcd0002cneg.txt'}:1: rectangle with a NaN corner dropped",
     ]
     report = summary.report()
-    assert "images: 2 (0 skipped)" in report
+    assert report.startswith(f"Cornell data at {tmp_path}\n") and "images: 2 (0 skipped)" in report
     assert "positive rectangles: 4 (3 valid, 1 dropped" in report
     assert "negative rectangles: 2 (1 valid, 1 dropped" in report
     assert str(tmp_path / "pcd0001cneg.txt") in report and summary.warnings[1] in report
@@ -312,6 +313,17 @@ def test_root_errors_name_the_root(tmp_path):
     with pytest.raises(CornellFormatError, match=r"no \*r.png images") as info:
         open_cornell(tmp_path)
     assert str(info.value).startswith(f"{tmp_path}: ")
+
+
+def test_is_labelled_root(tmp_path):
+    assert not is_labelled_root(tmp_path)
+    Image.new("RGB", (8, 8)).save(tmp_path / "plain.png")
+    make_sample(tmp_path / "01", "pcd0100", pos=None)  # an image without labels
+    assert not is_labelled_root(tmp_path)  # a folder of plain images
+    write(tmp_path / "01" / "pcd0100cpos.txt", RECT)
+    assert is_labelled_root(tmp_path) and is_labelled_root(tmp_path / "01")  # nested and flat
+    assert not is_labelled_root(tmp_path / "01" / "pcd0100r.png")
+    assert not is_labelled_root(tmp_path / "nowhere")
 
 
 def test_unknown_id_and_shared_arrays_are_guarded(tmp_path):

@@ -38,6 +38,7 @@ from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector, checkpoint_dict, in
 from grasp_viz.cornell import CornellFormatError
 from grasp_viz.geometry import grasp_from_opening, grasps_to_corners
 from grasp_viz.labels import Conflict
+from grasp_viz.predictions import coverage, matched
 from grasp_viz.retrain import Comparison, Retrainer, before_after
 from grasp_viz.session import Scored, Session
 from grasp_viz.teach import WALKTHROUGH, decode_steps, explain_gt, iou_vs_paper, matching_stats, mined_negatives
@@ -280,6 +281,10 @@ class App:
             on(gui.add_dropdown("Show", FILTERS, initial_value=view.filter), lambda v: self._set_filter(view, v))
             gui.add_button("Reset view").on_click(self.guarded(cid, "Reset view", lambda _: self.reset_camera(tab)))
         with gui.add_folder("Layers"):
+            if self.session.external is not None:
+                names = [e.image_path.name for e in self.session.entries]
+                h["external"] = gui.add_markdown(f"**{self.session.model}**: {coverage(*matched(self.session.external, names, ''), len(names))}. "
+                                 "The grid, anchor and matching layers are the embedded model's.")
             legend = "".join(
                 f'<div style="font-size:12px"><span style="display:inline-block;width:12px;height:12px;margin-right:6px;'
                 f'background:rgb{colour}"></span>{label}</div>' for label, colour in LAYERS.values())
@@ -1032,7 +1037,7 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
         else Path(checkpoint).name
     external = None
     if predictions is not None:
-        from grasp_viz.predictions import coverage, load_predictions, matched
+        from grasp_viz.predictions import load_predictions
 
         external = load_predictions(predictions)
         print(coverage(*matched(external, [e.image_path.name for e in entries], predictions), len(entries)))

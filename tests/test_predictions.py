@@ -108,6 +108,9 @@ def test_the_app_shows_and_scores_another_detectors_predictions(tmp_path):
                       predictions=predictions)
     with running(session, score=True) as app, raw_tabs(app, 1) as (tab,):
         assert app.retrainer is None  # retraining is for the embedded model
+        layers_note = tab.handles["external"].content
+        assert "the embedded model's" in layers_note
+        assert "predictions for 20 of 30 images; 10 without predictions (first: pcd0020r.png)" in layers_note
         wait_for(lambda: app.session.progress()[0] == 30, timeout=120, what="every image scored")
         s = app.session.scored("pcd0003")
         np.testing.assert_allclose(s.prediction.grasps, predictions["pcd0003r.png"].grasps)

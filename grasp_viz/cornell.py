@@ -70,7 +70,7 @@ class Summary:
     """What ``open_cornell`` found. Counts cover the samples that were kept."""
 
     root: Path
-    format: str = "Cornell"  # or "Jacquard": the layout the root was read in
+    kind: str = "Cornell"  # or "Jacquard": the dataset whose layout the root has
     images: int = 0
     pos_rectangles: int = 0  # as in the files, dropped ones included
     pos_valid: int = 0
@@ -84,9 +84,9 @@ class Summary:
 
     def report(self) -> str:
         """Human-readable multi-line text, as printed by ``grasp-viz data PATH``."""
-        nan = "NaN corners" if self.format == "Cornell" else "NaN values"  # Jacquard: x;y;theta;w;h
+        nan = "NaN corners" if self.kind == "Cornell" else "NaN values"  # Jacquard: x;y;theta;w;h
         lines = [
-            f"{self.format} data at {self.root}",
+            f"{self.kind} data at {self.root}",
             f"  images: {self.images} ({len(self.skipped)} skipped)",
             f"  positive rectangles: {self.pos_rectangles} "
             f"({self.pos_valid} valid, {self.pos_dropped} dropped for {nan})",
@@ -275,13 +275,13 @@ def open_cornell(root, strict: bool = True, decode_images: bool = False) -> Corn
     from grasp_viz import jacquard  # here, not at the top: jacquard imports this module
 
     root = Path(root)
-    format = _format(root)
-    summary = Summary(root=root, format=format)
+    kind = _kind(root)
+    summary = Summary(root=root, kind=kind)
     samples = {}
-    images = jacquard.find_images(root) if format == "Jacquard" else _find_images(root)
+    images = jacquard.find_images(root) if kind == "Jacquard" else _find_images(root)
     for id, image_path in images.items():
         try:
-            sample, pos, neg = _read_sample(id, image_path, decode_images, format)
+            sample, pos, neg = _read_sample(id, image_path, decode_images, kind)
         except CornellFormatError as error:
             if strict:
                 raise
@@ -301,7 +301,7 @@ def open_cornell(root, strict: bool = True, decode_images: bool = False) -> Corn
     return CornellDataset(root, samples, summary)
 
 
-def _format(root: Path) -> str:
+def _kind(root: Path) -> str:
     """``"Cornell"`` or ``"Jacquard"``: which dataset's files ``root`` holds (Cornell when it
     holds neither, so that the error then names Cornell's files)."""
     from grasp_viz import jacquard
@@ -338,11 +338,11 @@ def _find_images(root: Path) -> dict[str, Path]:
     return dict(sorted(found.items()))
 
 
-def _read_sample(id: str, image_path: Path, decode: bool, format: str) -> tuple[Sample, _Labels, _Labels]:
+def _read_sample(id: str, image_path: Path, decode: bool, kind: str) -> tuple[Sample, _Labels, _Labels]:
     """One image's sample, with its positive and negative label files as read."""
     from grasp_viz import jacquard
 
-    if format == "Jacquard":
+    if kind == "Jacquard":
         (pos_path, neg_path), read = jacquard.label_paths(image_path, id), jacquard.read_labels
     else:
         pos_path, neg_path = image_path.with_name(id + POS_SUFFIX), image_path.with_name(id + NEG_SUFFIX)
@@ -352,7 +352,7 @@ def _read_sample(id: str, image_path: Path, decode: bool, format: str) -> tuple[
     # (H, W, 3)[1::-1] is (W, H), the order of PIL's size and of read_rectangles.
     size = load_image(image_path).shape[1::-1] if decode else _header_size(image_path)
     pos = read(pos_path, size)
-    if format == "Cornell" and neg_path.is_file():  # Jacquard has no negatives
+    if kind == "Cornell" and neg_path.is_file():  # Jacquard has no negatives
         neg = _read_labels(neg_path, size)
     else:
         neg = _Labels(None, np.empty((0, 5)), [], 0)

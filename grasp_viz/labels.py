@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_viz.cornell import (MIN_SIDE, CornellDataset, CornellFormatError, atomic_write_text, within_margin,
+from grasp_viz.cornell import (IMAGE_SUFFIX, MIN_SIDE, CornellDataset, CornellFormatError, atomic_write_text, within_margin,
                                write_rectangles)
 from grasp_viz.geometry import grasps_to_corners
 
@@ -336,7 +336,7 @@ class LabelStore:
             raise ValueError("export into a new folder, not over the dataset")
         out.mkdir(parents=True, exist_ok=True)
         for sample in self.dataset:
-            image = out / sample.image_path.name
+            image = out / f"{sample.id}{IMAGE_SUFFIX}"  # Cornell's name, whatever the dataset's layout
             if not image.exists():
                 try:
                     os.link(sample.image_path, image)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from grasp_viz.augment import warp_grasps
-from grasp_viz.cornell import CornellFormatError, list_images, load_image, open_cornell
+from grasp_viz.cornell import CornellFormatError, is_labelled_root, list_images, load_image, open_cornell
 from grasp_viz.detector import Detector, Prediction, input_transform
 from grasp_viz.geometry import angle_difference, jaccard
 from grasp_viz.labels import Label, LabelStore
@@ -33,9 +33,9 @@ class Entry:
 
 
 def open_entries(path) -> list[Entry]:
-    """A Cornell root (labels shown), a folder of plain images, or one image file."""
+    """A Cornell or Jacquard root (labels shown), a folder of plain images, or one image file."""
     path = Path(path)
-    if path.is_dir() and (any(path.glob("*cpos.txt")) or any(path.glob("*/*cpos.txt"))):
+    if path.is_dir() and is_labelled_root(path):
         return [Entry(s.id, s.image_path, s.pos, s.neg) for s in open_cornell(path)]
     images = list_images(path)
     if not images:

@@ -2,9 +2,9 @@
 
 Image-wise folds put every image in a random fold; object-wise folds keep all images of one
 physical object in the same fold, so a model is tested on objects it has never seen (the
-two protocols of Lenz et al. 2015). The image -> object map comes from a ``z.txt``-style
-file, or, for a Jacquard root, from its ids (``<n>_<object>``), which need no file. Both are deterministic per seed and independent of the
-order in which ids are given.
+two protocols of Lenz et al. 2015). Both are deterministic per seed and independent of the
+order in which ids are given. The image -> object map comes from a ``z.txt``-style file or,
+for a Jacquard root, from its ids (``<n>_<object>``), which need no file.
 
 Split file: one line ``<image id> <fold>`` per image (fold 0-based), ``#`` comment lines
 for what made it (kind, k, seed), e.g.::

@@ -317,8 +317,6 @@ def test_label_store_adds_and_exports_on_a_jacquard_root(jacquard_root, tmp_path
     assert sorted(p.name for p in out.glob("*cpos.txt")) == sorted(f"{i}cpos.txt" for i in data.ids)
 
 
-@pytest.mark.xfail(strict=True, reason="labels.export_cornell names the image after the dataset's file "
-                   "(<id>_RGB.png), not <id>r.png, so the export mixes both layouts")
 def test_export_of_a_jacquard_root_reads_back_as_cornell(jacquard_root, tmp_path):
     root, _ = jacquard_root
     data = open_cornell(root)
@@ -350,3 +348,20 @@ def test_cli_eval_scores_the_jacquard_root_as_the_demo(jacquard_root):
     jacquard = tables(root)
     assert jacquard[0].startswith("images: 30   top-1 accuracy")
     assert jacquard == tables(DEMO_ROOT)
+
+
+def test_the_app_shows_a_jacquard_roots_labels_and_edits_them(jacquard_root, tmp_path):
+    from grasp_viz.labels import LabelStore
+    from grasp_viz.session import Session, open_entries
+
+    root, _ = jacquard_root
+    entries = open_entries(root)
+    data = open_cornell(root)
+    assert all(e.pos is not None for e in entries) and [e.id for e in entries] == data.ids
+    from test_app import raw_tabs, running, untrained_detector, wait_for
+
+    store = LabelStore(tmp_path / "labels", data)
+    with running(Session(entries, untrained_detector(), labels=store)) as app, raw_tabs(app, 1) as (tab,):
+        assert len(tab.drawn["gt_pos"][1]) == len(data[entries[0].id].pos)
+        app.edit(tab.client.client_id, lambda s, id: s.add(id, [320.0, 240.0, 60.0, 20.0, 15.0]))
+        wait_for(lambda: len(tab.labels) == len(data[entries[0].id].pos) + 1, what="the added label drawn")

@@ -69,6 +69,17 @@ def test_find_object_map(tmp_path, cornell_root):
     assert find_object_map(tmp_path) == objects
 
 
+def test_object_map_of_a_jacquard_root_comes_from_its_ids(tmp_path):
+    # Only the names matter: <n>_<object>_RGB.png, the object name may hold "_".
+    for name in ("cat/1a2b/0_1a2b_RGB.png", "cat/1a2b/1_1a2b_RGB.png", "0_ff_00_RGB.png"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"")
+    assert find_object_map(tmp_path) == tmp_path
+    assert read_object_map(tmp_path) == {"0_1a2b": "1a2b", "1_1a2b": "1a2b", "0_ff_00": "ff_00"}
+    objects = write(tmp_path / "objects.txt", Z_TXT)
+    assert find_object_map(tmp_path) == objects  # a map file, when there is one, wins
+
+
 # --- folds -------------------------------------------------------------------------------
 
 

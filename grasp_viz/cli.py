@@ -69,7 +69,7 @@ def cmd_tune(args: argparse.Namespace) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
-    from grasp_viz.data import cornell_items
+    from grasp_viz.data import cornell_items, image_hash
     from grasp_viz.detector import Detector
     from grasp_viz.evaluate import evaluate_items, evaluate_predictions
     from grasp_viz.predictions import coverage, load_predictions, matched
@@ -90,17 +90,17 @@ def cmd_eval(args: argparse.Namespace) -> None:
         print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
         return
     detector = Detector.load(args.checkpoint)
-    config = detector.meta.get("config", {})
-    here = Path(args.dataset).resolve()
-    seen = set()
-    if Path(config.get("dataset", "")).resolve() == here:
-        seen = set(ids) & set(detector.meta.get("ids", {}).get("train", []))
-    elif any(Path(root).resolve() == here for root in config.get("extra", [])):
-        seen = set(ids)  # an extra root joins training whole
-    if seen:
-        print(f"grasp-viz eval: warning: {len(seen)} of these {len(ids)} images were in the checkpoint's "
-              "training set", file=sys.stderr)
-    result = evaluate_items(detector, cornell_items(dataset, ids), full_image=args.full_image)
+    items = cornell_items(dataset, ids)
+    if "trained_on" not in detector.meta:
+        print("grasp-viz eval: warning: this checkpoint does not record its training images: "
+              "it may have been trained on some of these", file=sys.stderr)
+    else:  # recognised by their pixels: another path or copy of a training image is still one
+        trained = set(detector.meta["trained_on"])
+        seen = sum(image_hash(item.image) in trained for item in items)
+        if seen:
+            print(f"grasp-viz eval: warning: {seen} of these {len(ids)} images were in the checkpoint's "
+                  "training set", file=sys.stderr)
+    result = evaluate_items(detector, items, full_image=args.full_image)
     print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
 
 

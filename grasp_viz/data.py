@@ -8,6 +8,7 @@ samples through the fixed centre crop.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,12 @@ def cornell_items(dataset: CornellDataset, ids: list[str], labels=None) -> list[
     """Decode the images of ``ids`` once (a Cornell image is 0.9 MB as uint8); with a
     ``labels.LabelStore``, their positives are the corrected ones."""
     return [Item(id, dataset.load_image(id), labels.corrected(id) if labels else dataset[id].pos) for id in ids]
+
+
+def image_hash(image: np.ndarray) -> str:
+    """A fingerprint of an image's pixels and size: the same image under another path or name
+    has the same one, so a checkpoint can say which images it was trained on (``trained_on``)."""
+    return hashlib.sha1(str(image.shape).encode() + np.ascontiguousarray(image).tobytes()).hexdigest()[:16]
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:

@@ -32,7 +32,7 @@ from grasp_viz.anchors import AnchorConfig, default_angles
 from grasp_viz.augment import MAX_ANGLE, MAX_SHIFT
 from grasp_viz.cornell import open_cornell
 from grasp_viz.crops import crop_items, open_crops
-from grasp_viz.data import GraspDataset, cornell_items, collate
+from grasp_viz.data import GraspDataset, collate, cornell_items, image_hash
 from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
@@ -184,6 +184,7 @@ def train(cfg: TrainConfig) -> Path:
     config = {key: str(value) if isinstance(value, Path) else value for key, value in asdict(cfg).items()}
     config["extra"] = [str(root) for root in cfg.extra]
     ids = {"train": train_ids, "val": val_ids, "test": test_ids}
+    trained_on = sorted({image_hash(item.image) for item in train_items})  # by content, whatever the path
 
     def diverged(step: int, why: str) -> ValueError:
         return ValueError(f"training diverged at step {step}: {why}; stopped, {cfg.out} keeps only checkpoints "
@@ -195,7 +196,7 @@ def train(cfg: TrainConfig) -> Path:
             raise diverged(step, f"{len(bad)} weight tensors are not finite, e.g. {bad[0]}")
         path = cfg.out / name
         checkpoint = checkpoint_dict(model, anchors, config=config, ids=ids, step=step, metrics=metrics,
-                                     history=history, best=best)
+                                     history=history, best=best, trained_on=trained_on)
         if resumable:  # the optimiser state doubles the file; best.pt is for inference only
             checkpoint["optimizer"] = optimizer.state_dict()
         torch.save(checkpoint, path.with_suffix(".tmp"))

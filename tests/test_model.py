@@ -7,7 +7,7 @@ import pytest
 
 from grasp_viz.cli import main
 from grasp_viz.cornell import open_cornell
-from grasp_viz.data import cornell_items
+from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.paths import DEMO_ROOT, MODEL_DIR
@@ -57,3 +57,33 @@ def test_predict_on_a_cornell_folder_needs_no_other_argument(cornell_root, tmp_p
         assert len(scores) == 10 and scores == sorted(scores, reverse=True)  # --top 10, best first
         x, y = image["grasps"][0]["x"], image["grasps"][0]["y"]
         assert 160 <= x <= 480 and 80 <= y <= 400  # the top-1 lies in the centre crop it was found in
+
+
+def test_the_shipped_model_does_well_on_images_it_never_trained_on(shipped, cornell_root, tmp_path):
+    """Floors, not the card's figures: 30 new demo scenes (the card's 83.3 %) and folder 01's
+    10 validation images (10 of 10 when the checkpoint was kept)."""
+    from grasp_viz.demo import generate
+
+    generate(tmp_path / "unseen", seed=1)
+    unseen = open_cornell(tmp_path / "unseen")
+    trained = set(shipped.meta["trained_on"])
+    items = cornell_items(unseen, unseen.ids)
+    assert not any(image_hash(item.image) in trained for item in items)
+    result = evaluate_items(shipped, items)
+    assert 100 * result.accuracy == pytest.approx(card_accuracy(
+        "30 new demo scenes (`python -m grasp_viz.demo unseen --seed 1`)"), abs=0.05)
+    assert result.accuracy >= 0.75
+    val = cornell_items(open_cornell(cornell_root), shipped.meta["ids"]["val"])
+    assert len(val) == 10 and not any(image_hash(item.image) in trained for item in val)
+    assert evaluate_items(shipped, val).accuracy >= 0.8
+
+
+def test_eval_recognises_training_images_by_content_under_any_path(cornell_root, tmp_path, capsys):
+    copy = tmp_path / "elsewhere"
+    copy.mkdir()
+    for f in (cornell_root / "01").iterdir():
+        (copy / f.name.replace("pcd01", "img01")).write_bytes(f.read_bytes())  # other path, other names
+    assert main(["eval", "--dataset", str(copy)]) == 0
+    assert "warning: 90 of these 100 images were in the checkpoint's training set" in capsys.readouterr().err
+    assert main(["eval"]) == 0  # the demo set joined training whole
+    assert "warning: 30 of these 30 images" in capsys.readouterr().err

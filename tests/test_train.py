@@ -3,6 +3,8 @@ import torch
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
+from grasp_viz.data import cornell_items, image_hash
+from grasp_viz.evaluate import evaluate_items
 from grasp_viz.detector import Detector, checkpoint_dict
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
@@ -50,7 +52,12 @@ def test_a_few_steps_write_a_checkpoint_that_resumes(tmp_path):
     assert checkpoint["step"] == 2 and len(checkpoint["history"]) == 2
     assert checkpoint["config"]["batch_size"] == 2 and checkpoint["anchors"]["size"] == 54.0
     assert set(checkpoint["ids"]["val"]) | set(checkpoint["ids"]["train"]) == set(IDS)
-    assert best.exists() and Detector.load(best).meta["metrics"]["val_top1"] >= 0
+    kept = Detector.load(best)  # its recorded validation top-1 is what it scores on its validation images
+    data = open_cornell(DEMO_ROOT)
+    val = cornell_items(data, kept.meta["ids"]["val"])
+    assert len(val) == 3 and kept.meta["metrics"]["val_top1"] == evaluate_items(kept, val).accuracy
+    # its training images, recorded by their pixels
+    assert kept.meta["trained_on"] == sorted({image_hash(data.load_image(i)) for i in kept.meta["ids"]["train"]})
     cfg.iterations, cfg.resume = 3, tmp_path / "last.pt"
     train(cfg)
     resumed = torch.load(tmp_path / "last.pt", weights_only=True)

@@ -678,7 +678,8 @@ class App:
     def _adopt(self, checkpoint: Path) -> None:
         """A finished retrain's model becomes current, with its before / after on the images it
         held out."""
-        old, new = self.session.detector, Detector.load(checkpoint)
+        old = self.session.detector
+        new = Detector.load(checkpoint, str(next(old.model.parameters()).device))
         self.comparison = before_after(old, new, self.session.labels, new.meta.get("ids", {}).get("test", []),
                                        new.meta.get("config", {}).get("split", "image"))
         self._set_model(new, f"{checkpoint.parent.name} (retrained)")
@@ -1011,7 +1012,7 @@ def _to_image(grasps: np.ndarray, matrix: np.ndarray) -> np.ndarray:
 
 def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, full_image: bool = False,
           labels=None, predictions=None, ready: threading.Event | None = None,
-          stop: threading.Event | None = None) -> None:
+          stop: threading.Event | None = None, device: str = "auto") -> None:
     """Run the tool until Ctrl-C / SIGTERM (or ``stop`` is set). A labelled Cornell root gets
     a label store in ``labels`` (default: ``labels.default_labels_dir``). With ``predictions``
     (a file as ``predict`` writes it) another detector's grasps are shown and scored."""
@@ -1032,7 +1033,7 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
     if entries[0].pos is not None:
         store = LabelStore(labels or default_labels_dir(dataset), open_cornell(dataset))
         print(f"label corrections go to {store.directory}")
-    detector = Detector.load(checkpoint)
+    detector = Detector.load(checkpoint, device)
     name = "shipped" if checkpoint is None or Path(checkpoint).resolve() == DEFAULT_CHECKPOINT.resolve() \
         else Path(checkpoint).name
     external = None

@@ -89,7 +89,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         result = evaluate_predictions(cornell_items(dataset, ids), predictions, names)
         print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
         return
-    detector = Detector.load(args.checkpoint)
+    detector = Detector.load(args.checkpoint, args.device)
     items = cornell_items(dataset, ids)
     if "trained_on" not in detector.meta:
         print("grasp-viz eval: warning: this checkpoint does not record its training images: "
@@ -109,7 +109,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
     from grasp_viz.detector import Detector
     from grasp_viz.geometry import grasps_to_corners
 
-    detector = Detector.load(args.checkpoint)
+    detector = Detector.load(args.checkpoint, args.device)
     images = []
     for path in [image for path in args.paths for image in list_images(path)]:
         prediction = detector.predict(load_image(path), full_image=args.full_image)
@@ -139,13 +139,18 @@ def cmd_predict(args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> None:
     from grasp_viz.app import serve
 
-    serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels, args.predictions)
+    serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels, args.predictions,
+          device=args.device)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
     from grasp_viz.bench import main as bench
 
     bench(args.dataset, args.checkpoint, args.repeats, args.threads, args.retrain)
+
+
+def device_option(p) -> None:
+    p.add_argument("--device", default="auto", help="auto (CUDA when there is a GPU, else the CPU), cpu or cuda[:N]")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--max-angle", type=float, help="augmentation: rotation in degrees (paper: 15)")
         p.add_argument("--train-seed", type=int, help="seed of training only (default: --seed): reruns on one split")
         p.add_argument("--threads", type=int)
+        p.add_argument("--ema", type=float, metavar="DECAY",
+                       help="also keep an exponential moving average of the weights (e.g. 0.998), saved as ema.pt")
+        device_option(p)
         p.add_argument("--out", type=Path, help="output folder (default: runs/latest)")
         p.add_argument("--resume", type=Path, help="continue from a checkpoint's weights, optimiser and step")
         p.add_argument("--no-progress", dest="progress", action="store_false",
@@ -223,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score another detector's predictions (the JSON that predict writes) instead of a model")
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    device_option(p)
     p.set_defaults(run=cmd_eval)
 
     p = sub.add_parser("predict", help="predict grasps on images or folders, as JSON")
@@ -231,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", type=Path, help="write the JSON here instead of stdout")
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
     p.add_argument("--top", type=int, default=10, help="grasps per image, best first (0: all)")
+    device_option(p)
     p.set_defaults(run=cmd_predict)
 
     p = sub.add_parser("serve", help="the browser tool (viser): browse images, labels, anchors, predictions")
@@ -244,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: $XDG_DATA_HOME/grasp-viz/labels/<dataset>-<hash>, never the dataset)")
     p.add_argument("--predictions", type=Path, metavar="FILE",
                    help="show another detector's predictions (the JSON that predict writes) instead of the model's")
+    device_option(p)
     p.set_defaults(run=cmd_serve)
 
     p = sub.add_parser("bench", help="speed figures: medians and ratios measured side by side")

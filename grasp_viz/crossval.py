@@ -26,19 +26,24 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
 
     Each fold is scored twice: with the checkpoint kept by validation (``best.pt``, the
     summary's top level) and with the last step's weights (``summary["last_step"]``), so the
-    effect of model selection on a small validation part is measured, not assumed.
+    effect of model selection on a small validation part is measured, not assumed; with
+    ``cfg.ema``, a third time with the averaged weights (``summary["ema"]``).
     """
     data = open_cornell(cfg.dataset)
-    kept, last = [], []
+    kept, last, ema = [], [], []
     for fold in folds if folds is not None else range(cfg.folds):
         fold_cfg = replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
         checkpoint = train(fold_cfg)
         test_items = cornell_items(data, split_ids(fold_cfg, data.ids)[2])
-        for results, path in ((kept, checkpoint), (last, fold_cfg.out / "last.pt")):
+        scored = ((kept, checkpoint), (last, fold_cfg.out / "last.pt")) + ((ema, fold_cfg.out / "ema.pt"),) * (cfg.ema > 0)
+        for results, path in scored:
             results.append({**evaluate_items(Detector.load(path), test_items).to_json(), "fold": fold})
         print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * kept[-1]['accuracy']:.1f} % "
-              f"(last step: {100 * last[-1]['accuracy']:.1f} %)", flush=True)
+              f"(last step: {100 * last[-1]['accuracy']:.1f} %"
+              + (f", EMA: {100 * ema[-1]['accuracy']:.1f} %)" if ema else ")"), flush=True)
     summary = {"split": cfg.split, **_summarise(kept), "last_step": _summarise(last)}
+    if ema:
+        summary["ema"] = _summarise(ema)
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
@@ -59,7 +64,8 @@ def report(summary: dict) -> str:
         return "  ".join(f"{k}: {100 * v['mean']:.1f} ± {100 * v['std']:.1f}" for k, v in part[table].items())
 
     lines = [f"{summary['split']}-wise, folds {summary['folds']}"]
-    for title, part in (("kept by validation", summary), ("last step", summary["last_step"])):
+    parts = [("kept by validation", summary), ("last step", summary["last_step"])]
+    for title, part in parts + ([("weight average (EMA)", summary["ema"])] if "ema" in summary else []):
         lines += [f"{title}:",
                   f"  Table I  (angle < 30 deg), Jaccard >  {row(part, 'table_i_jaccard_at_30deg')}",
                   f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}"]

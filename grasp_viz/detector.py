@@ -35,6 +35,18 @@ DEFAULT_CHECKPOINT = MODEL_DIR / "fcgn_mobilenet_v2.pt"
 warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
 
 
+def resolve_device(name: str = "auto") -> torch.device:
+    """``"auto"``: CUDA when there is a GPU, else the CPU; ``"cpu"``; ``"cuda"`` (or
+    ``"cuda:N"``), refused clearly where there is none. Checkpoints load on either."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: this machine has no CUDA GPU (use --device cpu or auto)")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ValueError(f"--device must be auto, cpu or cuda, not {name!r}")
+    return torch.device(name)
+
+
 def decode_outputs(outputs: dict, config: AnchorConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Raw network outputs to grasps and scores, in network-input pixels.
 
@@ -83,8 +95,9 @@ class Detector:
     meta: dict  # the checkpoint's config, metrics and version, for display
 
     @classmethod
-    def load(cls, path: str | Path | None = None) -> "Detector":
-        """Load a checkpoint written by ``grasp-viz train`` (default: the shipped model)."""
+    def load(cls, path: str | Path | None = None, device: str = "cpu") -> "Detector":
+        """Load a checkpoint written by ``grasp-viz train`` (default: the shipped model) onto
+        ``device`` (see ``resolve_device``), whichever device it was trained on."""
         path = Path(path) if path is not None else DEFAULT_CHECKPOINT
         checkpoint = read_checkpoint(path)
         try:
@@ -93,7 +106,7 @@ class Detector:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} is not a grasp-viz checkpoint: bad model or anchors ({error})") from error
         load_weights(model, checkpoint, path)
-        model.eval()
+        model.to(resolve_device(device)).eval()
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer")}
         meta["path"] = str(path)
         return cls(model, anchors, meta)
@@ -115,7 +128,9 @@ class Detector:
             raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
         matrix = input_transform(image.shape[:2], full_image)
         net_input = image if full_image else warp_image(image, matrix, OUT_SIZE)
-        outputs = self.model(to_tensor(net_input)[None])
+        device = next(self.model.parameters()).device
+        outputs = self.model(to_tensor(net_input)[None].to(device))
+        outputs = {key: value.float().cpu() if torch.is_tensor(value) else value for key, value in outputs.items()}
         grasps, scores = decode_outputs(outputs, self.anchors)
         grasps = grasps[0].double().numpy()
         h, w = net_input.shape[:2]

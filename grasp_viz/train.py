@@ -33,7 +33,7 @@ from grasp_viz.augment import MAX_ANGLE, MAX_SHIFT
 from grasp_viz.cornell import open_cornell
 from grasp_viz.crops import crop_items, open_crops
 from grasp_viz.data import GraspDataset, collate, cornell_items, image_hash
-from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint
+from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint, resolve_device
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
 from grasp_viz.loss import fcgn_loss, targets
@@ -77,6 +77,10 @@ class TrainConfig:
     seed: int = 0  # of the folds and the validation part; of training too unless train_seed is set
     train_seed: int | None = None  # initialisation, augmentation and batch order: reruns on the same split
     threads: int = 2
+    device: str = "auto"  # "auto": CUDA when there is a GPU (bf16 autocast there), else the CPU
+    # Decay of an exponential moving average of the weights, validated and saved as ema.pt beside
+    # the raw ones (0: none, as in the paper; ~0.998 smooths the last few hundred steps).
+    ema: float = 0.0
     out: Path = Path("runs/latest")
     resume: Path | None = None
     progress: bool = True
@@ -161,7 +165,8 @@ def train(cfg: TrainConfig) -> Path:
         load_imagenet(model, cfg.pretrained)
     # channels_last: oneDNN's depthwise convolutions train ~10x faster in it on the CPU
     # (MobileNetV2, batch 8 at 320 px, forward + backward: 0.65 s against 7.1 s).
-    model = model.to(memory_format=torch.channels_last)
+    device = resolve_device(cfg.device)
+    model = model.to(device, memory_format=torch.channels_last)
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]  # biases and BN
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
@@ -179,6 +184,11 @@ def train(cfg: TrainConfig) -> Path:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{cfg.resume}: its optimizer state does not fit this run ({error})") from error
         start, history, best = resume["step"], resume.get("history", []), resume.get("best")
+    # torch's EMA of parameters and buffers (BN statistics too): its first update copies the weights.
+    ema = torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema),
+                                              use_buffers=True) if cfg.ema > 0 else None
+    if ema is not None and resume is not None and "ema" in resume:
+        ema.load_state_dict(resume["ema"])
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     config = {key: str(value) if isinstance(value, Path) else value for key, value in asdict(cfg).items()}
@@ -190,15 +200,17 @@ def train(cfg: TrainConfig) -> Path:
         return ValueError(f"training diverged at step {step}: {why}; stopped, {cfg.out} keeps only checkpoints "
                           "from before (a lower --lr may help)")
 
-    def save(name: str, step: int, metrics: dict, resumable: bool) -> Path:
-        bad = nonfinite(model.state_dict())
+    def save(name: str, step: int, metrics: dict, resumable: bool, weights: torch.nn.Module = model) -> Path:
+        bad = nonfinite(weights.state_dict())
         if bad:  # a step can turn the weights inf with a finite loss; keep the good checkpoint
             raise diverged(step, f"{len(bad)} weight tensors are not finite, e.g. {bad[0]}")
         path = cfg.out / name
-        checkpoint = checkpoint_dict(model, anchors, config=config, ids=ids, step=step, metrics=metrics,
+        checkpoint = checkpoint_dict(weights, anchors, config=config, ids=ids, step=step, metrics=metrics,
                                      history=history, best=best, trained_on=trained_on)
         if resumable:  # the optimiser state doubles the file; best.pt is for inference only
             checkpoint["optimizer"] = optimizer.state_dict()
+            if ema is not None:
+                checkpoint["ema"] = ema.state_dict()
         torch.save(checkpoint, path.with_suffix(".tmp"))
         os.replace(path.with_suffix(".tmp"), path)  # a crash mid-save leaves the old file
         return path
@@ -213,19 +225,26 @@ def train(cfg: TrainConfig) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = get_lr(cfg, step)
         images, gts = next(stream)
-        outputs = model(images.contiguous(memory_format=torch.channels_last))
-        matches, deltas = targets(gts, outputs["grid"], anchors)
-        losses = fcgn_loss(outputs, matches, deltas)
+        # bf16 autocast on a GPU (no loss scaling needed); the CPU trains in float32
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            outputs = model(images.to(device).contiguous(memory_format=torch.channels_last))
+        outputs = {key: value.float() if torch.is_tensor(value) else value for key, value in outputs.items()}
+        matches, deltas = targets(gts, outputs["grid"], anchors)  # the matching runs on the CPU
+        losses = fcgn_loss(outputs, matches.to(device), deltas.to(device))
         if not torch.isfinite(losses["loss"]):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         optimizer.step()
+        if ema is not None:
+            ema.update_parameters(model)
         record = {"step": step + 1, **{k: v.item() for k, v in losses.items()}, "lr": get_lr(cfg, step)}
         bar.set_postfix(loss=f"{record['loss']:.3f}", cls=f"{record['cls']:.3f}", reg=f"{record['reg']:.4f}")
         history.append(record)  # before best.pt is saved below, so its history ends at its own step
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations:
             record["val"] = validate(model, anchors, val_items)
+            if ema is not None:
+                record["val_ema"] = validate(ema.module, anchors, val_items)
             record["images_per_s"] = cfg.batch_size * cfg.eval_every / (time.perf_counter() - tic)
             # Ties go to the later step: a top-1 over a few images moves in steps of 1/n, so a
             # tie says nothing, while the later weights have trained longer. (Keeping the first,
@@ -241,6 +260,8 @@ def train(cfg: TrainConfig) -> Path:
             with open(cfg.log, "a") as log:
                 log.write(json.dumps(record) + "\n")
     last = save("last.pt", cfg.iterations, {"val_top1": history[-1].get("val")}, resumable=True)
+    if ema is not None:
+        save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
     return cfg.out / "best.pt" if best is not None else last
 
 

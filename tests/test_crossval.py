@@ -23,3 +23,12 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
     last = summary["last_step"]
     assert last["folds"] == [0, 3] and [r["per_image"] for r in last["per_fold"]] == [
         r["per_image"] for r in summary["per_fold"]]
+
+
+def test_cross_validation_scores_the_weight_average_too(tmp_path):
+    cfg = TrainConfig(split="object", folds=5, iterations=2, batch_size=2, warmup=1, pretrained=None,
+                      val_fraction=0, progress=False, eval_every=10, out=tmp_path, ema=1e-12)
+    summary = cross_validate(cfg, folds=[1])
+    # decay ~0: the average is the last weights, so it scores exactly as the last step
+    assert [r["per_image"] for r in summary["ema"]["per_fold"]] == [r["per_image"] for r in summary["last_step"]["per_fold"]]
+    assert "weight average (EMA):" in report(summary)

@@ -111,3 +111,27 @@ def test_weights_that_do_not_fit_their_model_name_the_file(tmp_path):
     with pytest.raises(ValueError, match=f"^{re.escape(str(path))} is not a grasp-viz checkpoint: its weights do "
                                          "not fit a mobilenet_v2 FCGN with k=6$"):
         Detector.load(path)
+
+
+def test_devices_resolve_and_a_missing_gpu_is_a_clear_error(monkeypatch):
+    from grasp_viz.detector import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu") and resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="no CUDA GPU"):
+        resolve_device("cuda")
+    with pytest.raises(ValueError, match="must be auto, cpu or cuda"):
+        resolve_device("tpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == torch.device("cuda") and resolve_device("cuda:1") == torch.device("cuda:1")
+
+
+def test_predict_on_a_device_gives_the_cpus_answer():
+    from grasp_viz.cornell import load_image
+    from grasp_viz.paths import DEMO_ROOT
+
+    image = load_image(DEMO_ROOT / "pcd0003r.png")
+    device = "cuda" if torch.cuda.is_available() else "cpu"  # CI: the CPU path through the same code
+    a, b = Detector.load(device="cpu").predict(image), Detector.load(device=device).predict(image)
+    np.testing.assert_allclose(a.grasps, b.grasps, atol=1e-3)
+    np.testing.assert_allclose(a.scores, b.scores, atol=1e-4)

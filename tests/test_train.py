@@ -127,3 +127,27 @@ def test_counts_below_one_are_refused_up_front(name, tmp_path):
     with pytest.raises(ValueError, match=f"^{name} must be at least 1, not 0$"):
         train(cfg)
     assert not (tmp_path / "last.pt").exists()
+
+
+@pytest.mark.parametrize("decay", [0.0, 1.0])
+def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at_1(tmp_path, decay):
+    # decay 0 averages nothing away: the last weights; decay 1 keeps its first update, a copy of
+    # the weights after step 1 (torch's EMA starts from a copy). ema must be > 0 to be on, so
+    # decay 0 is tested as 1e-12.
+    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=3, warmup=1, pretrained=None, out=tmp_path / "run",
+                      progress=False, val_fraction=0.1, ema=decay or 1e-12)
+    train(cfg)
+    ema = torch.load(tmp_path / "run" / "ema.pt", weights_only=True)["state_dict"]
+    if decay == 0:
+        expected = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["state_dict"]
+    else:
+        first = TrainConfig(**{**cfg.__dict__, "iterations": 1, "eval_every": 1, "ema": 0.0, "out": tmp_path / "one"})
+        first.warmup, first.schedule = 1, cfg.schedule
+        train(first)
+        expected = torch.load(tmp_path / "one" / "last.pt", weights_only=True)["state_dict"]
+    for name, value in expected.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(ema[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert "ema" in last and last["history"][-1]["val_ema"] == pytest.approx(
+        torch.load(tmp_path / "run" / "ema.pt", weights_only=True)["metrics"]["val_top1"])

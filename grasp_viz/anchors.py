@@ -18,11 +18,17 @@ from dataclasses import dataclass, field
 
 import torch
 
+from grasp_viz.geometry import normalize_angle
 
-def default_angles(k: int) -> tuple[float, ...]:
+
+def default_angles(k: int, offset: float = 0.0) -> tuple[float, ...]:
     """k angles, 180/k apart, symmetric about 0 and in (-90, 90): the bins of width 180/k
-    tile the half-turn, so every grasp angle is within 90/k of one anchor."""
-    return tuple(90.0 - 180.0 / k * (i + 0.5) for i in range(k))
+    tile the half-turn, so every grasp angle is within 90/k of one anchor.
+
+    ``offset`` turns them all (normalised to [-90, 90)), a deviation from the paper: with
+    ``90 / k`` (15 for k = 6: -90, 60, 30, 0, -30, -60) the commonest Cornell angles, 0 and 90,
+    sit at bin centres instead of on the borders between two anchors."""
+    return tuple(normalize_angle(90.0 - 180.0 / k * (i + 0.5) + offset) for i in range(k))
 
 
 @dataclass(frozen=True)

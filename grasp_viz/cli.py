@@ -198,6 +198,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--eval-every", type=int, help="iterations between validations")
         p.add_argument("--anchor-size", type=float)
         p.add_argument("--k", type=int, help="anchor angles per cell")
+        p.add_argument("--full-share", type=float, metavar="SHARE",
+                       help="share of each batch taken from the full images rather than the --crops (default: by count)")
+        p.add_argument("--ignore-correct", action="store_true", default=None,
+                       help="mine no hard negative whose decoded box passes the metric (not the paper's)")
+        p.add_argument("--anchor-offset", type=float, metavar="DEG",
+                       help="turn the anchor angles (90/k puts 0 and 90 deg at bin centres; the paper: 0)")
         p.add_argument("--max-shift", type=float, help="augmentation: crop shift in px (paper: 50)")
         p.add_argument("--max-angle", type=float, help="augmentation: rotation in degrees (paper: 15)")
         p.add_argument("--train-seed", type=int, help="seed of training only (default: --seed): reruns on one split")

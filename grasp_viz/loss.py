@@ -14,8 +14,9 @@ import torch
 import torch.nn.functional as F
 
 from grasp_viz.anchors import AnchorConfig
-from grasp_viz.coder import encode
+from grasp_viz.coder import decode, encode
 from grasp_viz.matching import UNMATCHED, match
+from grasp_viz.metric import is_correct
 
 ALPHA = 10.0  # weight of the regression term (the paper's alpha)
 NEG_POS_RATIO = 3  # hard negatives kept per positive (the paper's 3N)
@@ -42,27 +43,54 @@ def targets(gts: list[torch.Tensor], grid: tuple[int, int], config: AnchorConfig
     return torch.stack(all_matches), torch.stack(all_deltas)
 
 
-def hard_negatives(score: torch.Tensor, positive: torch.Tensor, ratio: int = NEG_POS_RATIO) -> torch.Tensor:
+def hard_negatives(score: torch.Tensor, positive: torch.Tensor, ratio: int = NEG_POS_RATIO,
+                   ignore: torch.Tensor | None = None) -> torch.Tensor:
     """Per image, the ``ratio * (its positives)`` non-positive anchors of highest score.
 
     Args:
         score: ``(B, A)`` graspable score (any monotone score: probability or logit margin).
         positive: ``(B, A)`` bool.
+        ignore: ``(B, A)`` bool anchors never mined (``not_wrong``); the next hardest take their
+            places, so the count stays ``ratio`` per positive where there are enough.
     Returns:
         ``(B, A)`` bool mask of the mined negatives.
     """
-    score = score.masked_fill(positive, -torch.inf)
+    out = positive if ignore is None else positive | ignore
+    score = score.masked_fill(out, -torch.inf)
     rank = score.argsort(dim=1, descending=True).argsort(dim=1)  # (B, A): 0 = hardest
     keep = (ratio * positive.sum(dim=1, keepdim=True)).clamp(max=positive.shape[1])
-    return (rank < keep) & ~positive
+    return (rank < keep) & ~out
 
 
-def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor) -> dict[str, torch.Tensor]:
+def not_wrong(outputs: dict, gts: list[torch.Tensor], config: AnchorConfig, candidates: torch.Tensor) -> torch.Tensor:
+    """``(B, A)`` bool: the ``candidates`` whose box, as the current model decodes it, passes the
+    rectangle metric against some GT of their image (Jaccard > 25 %, angle < 30 deg).
+
+    A deviation from the paper, whose mining treats every unmatched anchor as a negative: on
+    Cornell many of the hardest negatives are such boxes -- a positive's twin at the bin
+    border, or its neighbour cell's anchor regressed onto the same grasp -- and training the
+    classifier against them teaches it to rank right grasps low. Like the band between the
+    positive and negative IoU thresholds of IoU-matched detectors, they are neither positive
+    nor negative. ``candidates`` (e.g. the hardest few per image) keeps the polygon work small.
+    """
+    anchors = config.anchors(outputs["grid"]).to(outputs["deltas"].device)
+    boxes = decode(anchors, outputs["deltas"].detach(), config.k).float().cpu().numpy()  # (B, A, 5)
+    out = torch.zeros(candidates.shape, dtype=torch.bool)
+    for b, g in enumerate(gts):
+        index = torch.nonzero(candidates[b].cpu()).squeeze(1)
+        if len(g) and len(index):
+            out[b, index] = torch.from_numpy(is_correct(boxes[b, index.numpy()], g.cpu().numpy()))
+    return out.to(candidates.device)
+
+
+def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
+              ignore: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Eq. (3)-(5) on the network's raw outputs.
 
     Args:
         outputs: ``{"deltas": (B, A, 5), "logits": (B, A, 2)}`` from ``FCGN.forward``.
         matches: ``(B, A)`` from ``targets``; target_deltas: ``(B, A, 5)``.
+        ignore: ``(B, A)`` bool anchors left out of the mining (``not_wrong``); ``None``: the paper's.
     Returns:
         ``{"loss", "cls", "reg"}`` scalars (``loss = cls + ALPHA * reg``) and ``"positives"``.
         With no positive in the batch the loss is 0 (finite), as no negative is mined.
@@ -73,8 +101,9 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor)
     ce = ce.view_as(positive)  # (B, A)
     with torch.no_grad():
         score = logits[..., 1] - logits[..., 0]  # monotone in P(graspable)
-    negative = hard_negatives(score, positive)
+    negative = hard_negatives(score, positive, ignore=ignore)
     n = positive.sum().clamp(min=1).float()
     cls = ce[positive | negative].sum() / n
     reg = F.smooth_l1_loss(deltas[positive], target_deltas[positive], beta=1.0, reduction="sum") / n
-    return {"loss": cls + ALPHA * reg, "cls": cls, "reg": reg, "positives": positive.sum()}
+    ignored = torch.zeros(()) if ignore is None else ignore.sum()
+    return {"loss": cls + ALPHA * reg, "cls": cls, "reg": reg, "positives": positive.sum(), "ignored": ignored}

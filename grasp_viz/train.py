@@ -36,7 +36,8 @@ from grasp_viz.data import GraspDataset, collate, cornell_items, image_hash
 from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint, resolve_device
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
-from grasp_viz.loss import fcgn_loss, targets
+from grasp_viz.loss import NEG_POS_RATIO, fcgn_loss, hard_negatives, not_wrong, targets
+from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN, load_imagenet
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.splits import find_object_map, image_folds, object_folds, read_object_map
@@ -62,6 +63,11 @@ class TrainConfig:
     pretrained: Path | None = Path(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS else None
     anchor_size: float = 54.0  # the paper's 54 x 54
     k: int = 6  # anchor angles per cell
+    anchor_offset: float = 0.0  # turn the k anchor angles (deg); 90/k: 0 and 90 at bin centres (not the paper's)
+    # Share of each batch drawn from the full images (dataset and extra roots) rather than the
+    # crops; None: every training image as often as any other (crops are then 95 % of Cornell's).
+    full_share: float | None = None
+    ignore_correct: bool = False  # mine no negative whose decoded box passes the metric (loss.not_wrong; not the paper's)
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
@@ -86,7 +92,7 @@ class TrainConfig:
     progress: bool = True
 
     def anchors(self) -> AnchorConfig:
-        return AnchorConfig(size=self.anchor_size, angles=default_angles(self.k))
+        return AnchorConfig(size=self.anchor_size, angles=default_angles(self.k, self.anchor_offset))
 
 
 def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], list[str]]:
@@ -122,13 +128,25 @@ def get_lr(cfg: TrainConfig, step: int) -> float:
     raise ValueError(f"schedule must be 'inverse' or 'cosine', not {cfg.schedule!r}")
 
 
-def batches(dataset: GraspDataset, batch_size: int, seed: int):
-    """Endless shuffled batches; a new permutation each epoch."""
+def batches(dataset: GraspDataset, batch_size: int, seed: int, full: int | None = None,
+            full_share: float | None = None):
+    """Endless shuffled batches; a new permutation each epoch. With ``full_share``, each batch
+    holds ``round(full_share * batch_size)`` of the first ``full`` items (the full images) and
+    the rest from the others (the crops), each pool in its own endless permutations."""
     rng = np.random.default_rng(seed)
+    if full_share is None:
+        while True:
+            order = rng.permutation(len(dataset))
+            for start in range(0, len(order) - batch_size + 1, batch_size):
+                yield collate([dataset[i] for i in order[start:start + batch_size]])
+
+    def endless(pool: np.ndarray):
+        while True:
+            yield from rng.permutation(pool)
+    k = round(full_share * batch_size)
+    fulls, crops = endless(np.arange(full)), endless(np.arange(full, len(dataset)))
     while True:
-        order = rng.permutation(len(dataset))
-        for start in range(0, len(order) - batch_size + 1, batch_size):
-            yield collate([dataset[i] for i in order[start:start + batch_size]])
+        yield collate([dataset[next(fulls)] for _ in range(k)] + [dataset[next(crops)] for _ in range(batch_size - k)])
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -150,8 +168,13 @@ def train(cfg: TrainConfig) -> Path:
     for root in cfg.extra:
         extra = open_cornell(root)
         train_items += cornell_items(extra, extra.ids)
+    full = len(train_items)  # full images first, then the crops
     if cfg.crops is not None:
         train_items += crop_items(open_crops(cfg.crops))
+    if cfg.full_share is not None and not (0 <= cfg.full_share <= 1 and (full or cfg.full_share == 0)
+                                           and (len(train_items) > full or cfg.full_share == 1)):
+        raise ValueError(f"--full-share {cfg.full_share}: needs a share in [0, 1] and images on both sides "
+                         f"({full} full images, {len(train_items) - full} crops)")
     if len(train_items) < cfg.batch_size:  # batches() would never yield a batch: a silent hang
         raise ValueError(f"{cfg.dataset}: {len(train_items)} training images, fewer than the batch size "
                          f"{cfg.batch_size}")
@@ -216,7 +239,7 @@ def train(cfg: TrainConfig) -> Path:
         return path
 
     dataset = GraspDataset(train_items, train=True, seed=train_seed, max_shift=cfg.max_shift, max_angle=cfg.max_angle)
-    stream = batches(dataset, cfg.batch_size, train_seed)
+    stream = batches(dataset, cfg.batch_size, train_seed, full, cfg.full_share)
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, disable=not cfg.progress,
                desc="train", unit="it")
     model.train()
@@ -230,7 +253,13 @@ def train(cfg: TrainConfig) -> Path:
             outputs = model(images.to(device).contiguous(memory_format=torch.channels_last))
         outputs = {key: value.float() if torch.is_tensor(value) else value for key, value in outputs.items()}
         matches, deltas = targets(gts, outputs["grid"], anchors)  # the matching runs on the CPU
-        losses = fcgn_loss(outputs, matches.to(device), deltas.to(device))
+        matches, deltas = matches.to(device), deltas.to(device)
+        ignore = None
+        if cfg.ignore_correct:  # checked among the 2 x 3N hardest: where the mining looks
+            positive = matches != UNMATCHED
+            score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
+            ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
+        losses = fcgn_loss(outputs, matches, deltas, ignore)
         if not torch.isfinite(losses["loss"]):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)

@@ -37,3 +37,16 @@ def test_ceil_rule_cells(x, col):
 def test_points_outside_the_grid_have_no_cell():
     _, inside = AnchorConfig().cell_of(torch.tensor([[-1.0, 5], [5, 320.5], [330, 5]]), (10, 10))
     assert inside.tolist() == [False, False, False]
+
+
+def test_turned_anchors_put_the_commonest_cornell_angles_at_bin_centres():
+    from grasp_viz.matching import assign
+
+    assert default_angles(6, 15.0) == pytest.approx((-90, 60, 30, 0, -30, -60))
+    gts = torch.tensor([[160.0, 160, 40, 20, 0.0], [160.0, 160, 40, 20, -90.0], [100.0, 100, 40, 20, 89.0]])
+    for offset, expected in ((0.0, [15.0, 15.0, 14.0]), (15.0, [0.0, 0.0, 1.0])):
+        config = AnchorConfig(angles=default_angles(6, offset))
+        anchors = config.anchors((10, 10))
+        won = assign(gts, (10, 10), config)
+        diffs = (anchors[won, 4] - gts[:, 4] + 90) % 180 - 90
+        assert diffs.abs().tolist() == pytest.approx(expected)  # paper: on a border (15 = 90/k); turned: centred

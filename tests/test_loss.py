@@ -85,3 +85,28 @@ def test_normalised_by_the_number_of_positives():
     one = fcgn_loss({"logits": logits, "deltas": deltas}, m1, target)
     two = fcgn_loss({"logits": logits.repeat(2, 1, 1), "deltas": deltas.repeat(2, 1, 1)}, m2, target.repeat(2, 1, 1))
     assert two["loss"].item() == pytest.approx(one["loss"].item(), rel=1e-5)
+
+
+def test_a_negative_whose_box_is_right_is_not_mined_and_the_next_hardest_is():
+    from grasp_viz.coder import encode
+    from grasp_viz.loss import not_wrong
+
+    gt = torch.tensor([[100.0, 100, 40, 20, 15.0]])  # matched by its cell's 15 deg anchor
+    matches, deltas = targets([gt], (10, 10), CONFIG)
+    positive = matches != UNMATCHED
+    anchors = CONFIG.anchors((10, 10))
+    (pos,) = torch.nonzero(positive[0]).squeeze(1).tolist()
+    twin = pos + 1  # the same cell's next anchor (-15 deg): unmatched, but it can decode onto the GT
+    out = {"grid": (10, 10), "deltas": torch.zeros(1, 600, 5), "logits": torch.zeros(1, 600, 2)}
+    out["deltas"][0, twin] = encode(anchors[[twin]], gt, CONFIG.k)[0]
+    margin = torch.linspace(0, 1, 600)  # scores: the later anchors harder ...
+    margin[twin] = 5.0  # ... and the twin the hardest of all
+    out["logits"][0, :, 1] = margin
+    paper = hard_negatives(out["logits"][..., 1], positive)
+    assert paper[0, twin] and paper.sum() == 3
+    ignore = not_wrong(out, [gt], CONFIG, torch.ones(1, 600, dtype=torch.bool))
+    assert ignore[0, twin] and ignore.sum() <= 2  # the twin; at most the positive itself besides
+    mined = hard_negatives(out["logits"][..., 1], positive, ignore=ignore)
+    assert not mined[0, twin] and mined.sum() == 3 and mined[0, -1]  # the next hardest fill in
+    losses = fcgn_loss(out, matches, deltas, ignore)
+    assert losses["ignored"] == ignore.sum() and losses["cls"] < fcgn_loss(out, matches, deltas)["cls"]

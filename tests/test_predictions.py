@@ -11,7 +11,7 @@ from grasp_viz.cornell import load_image, open_cornell
 from grasp_viz.geometry import grasps_to_corners, normalize_angle
 from grasp_viz.metric import accuracy, top1_overlaps
 from grasp_viz.paths import DEMO_ROOT
-from grasp_viz.predictions import SCHEMA, FIELDS, PredictionsError, load_predictions
+from grasp_viz.predictions import FIELDS, SCHEMA, load_predictions
 
 DATA = open_cornell(DEMO_ROOT)
 

@@ -151,3 +151,33 @@ def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at
     last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     assert "ema" in last and last["history"][-1]["val_ema"] == pytest.approx(
         torch.load(tmp_path / "run" / "ema.pt", weights_only=True)["metrics"]["val_top1"])
+
+
+def test_the_ignore_band_is_wired_into_training(tmp_path):
+    counts = {}
+    for on in (False, True):
+        cfg = TrainConfig(iterations=3, batch_size=4, eval_every=3, warmup=1, pretrained=None, out=tmp_path / str(on),
+                          progress=False, val_fraction=0, ignore_correct=on)
+        train(cfg)
+        history = torch.load(tmp_path / str(on) / "last.pt", weights_only=True)["history"]
+        counts[on] = sum(h["ignored"] for h in history)
+    # untrained heads decode to the anchors themselves, and some anchors already pass the metric
+    assert counts[False] == 0 and counts[True] > 0
+
+
+def test_batches_take_the_chosen_share_of_full_images():
+    from grasp_viz.train import batches
+
+    class Numbers:  # item i is the image "i"
+        def __len__(self):
+            return 10
+
+        def __getitem__(self, i):
+            return torch.tensor([float(i)]), torch.zeros((0, 5))
+
+    stream = batches(Numbers(), 4, seed=0, full=3, full_share=0.5)
+    seen = [next(stream)[0].flatten().tolist() for _ in range(30)]
+    assert all(sum(v < 3 for v in batch) == 2 for batch in seen)  # 2 of 4 from the 3 full images
+    assert {v for batch in seen for v in batch} == set(range(10))  # every image of both pools comes up
+    with pytest.raises(ValueError, match="images on both sides"):
+        train(TrainConfig(iterations=1, batch_size=2, pretrained=None, progress=False, full_share=0.5))

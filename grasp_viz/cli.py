@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -47,7 +48,9 @@ def train_config(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> None:
     from grasp_viz.train import train
 
-    print(f"checkpoint: {train(train_config(args))}")
+    path = train(train_config(args))
+    if int(os.environ.get("RANK", 0)) == 0:  # under torchrun, one line, from the process that wrote it
+        print(f"checkpoint: {path}")
 
 
 def cmd_cv(args: argparse.Namespace) -> None:
@@ -186,7 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--extra", type=Path, nargs="+", help="more Cornell roots added whole to the training side")
         p.add_argument("--labels", type=Path, help="labels directory: train on the corrected positives")
         p.add_argument("--init", type=Path, help="fine-tune from this checkpoint's weights")
-        p.add_argument("--log", type=Path, help="append one JSON line per iteration here")
+        p.add_argument("--log", "--log-file", type=Path, dest="log",
+                       help="append one JSON line per iteration here (under torchrun: --log-file)")
         p.add_argument("--iterations", type=int)
         p.add_argument("--batch-size", type=int)
         p.add_argument("--optimizer", choices=["adamw", "sgd"], help="default adamw (see grasp_viz/train.py)")

@@ -1,6 +1,7 @@
 """Train FCGN (Zhou et al. 2018) on a Cornell-format dataset, on the CPU.
 
     grasp-viz train --dataset ../shared/data/cornell --split object --fold 0 --iterations 2000
+    torchrun --nproc_per_node 2 -m grasp_viz.cli train ...    # data-parallel (DDP), rank 0 writes
 
 Reads top to bottom: config, the train/validation/test ids, the model and optimiser,
 ``get_lr``, the loop. Model selection uses a validation part carved out of the training
@@ -17,6 +18,7 @@ A CPU affords a few thousand iterations, not the tens of thousands SGD needs her
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -189,9 +191,16 @@ def train(cfg: TrainConfig) -> Path:
     # channels_last: oneDNN's depthwise convolutions train ~10x faster in it on the CPU
     # (MobileNetV2, batch 8 at 320 px, forward + backward: 0.65 s against 7.1 s).
     device = resolve_device(cfg.device)
-    model = model.to(device, memory_format=torch.channels_last)
-    decay = [p for n, p in model.named_parameters() if p.ndim > 1]
-    no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]  # biases and BN
+    rank, world = distributed_start(device)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    lead = rank == 0  # only the first process logs, validates and writes checkpoints
+    net = model.to(device, memory_format=torch.channels_last)
+    # DDP averages the gradients of the processes' batches: the effective batch is world x batch_size.
+    model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device] if device.type == "cuda" else None) \
+        if world > 1 else net
+    decay = [p for n, p in net.named_parameters() if p.ndim > 1]
+    no_decay = [p for n, p in net.named_parameters() if p.ndim <= 1]  # biases and BN
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     if cfg.optimizer == "adamw":
         optimizer = torch.optim.AdamW(groups, lr=cfg.lr)
@@ -201,14 +210,14 @@ def train(cfg: TrainConfig) -> Path:
         raise ValueError(f"optimizer must be 'adamw' or 'sgd', not {cfg.optimizer!r}")
     start, history, best = 0, [], None
     if resume is not None:
-        load_weights(model, resume, cfg.resume)
+        load_weights(net, resume, cfg.resume)
         try:
             optimizer.load_state_dict(resume["optimizer"])
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{cfg.resume}: its optimizer state does not fit this run ({error})") from error
         start, history, best = resume["step"], resume.get("history", []), resume.get("best")
     # torch's EMA of parameters and buffers (BN statistics too): its first update copies the weights.
-    ema = torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema),
+    ema = torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema),
                                               use_buffers=True) if cfg.ema > 0 else None
     if ema is not None and resume is not None and "ema" in resume:
         ema.load_state_dict(resume["ema"])
@@ -223,7 +232,7 @@ def train(cfg: TrainConfig) -> Path:
         return ValueError(f"training diverged at step {step}: {why}; stopped, {cfg.out} keeps only checkpoints "
                           "from before (a lower --lr may help)")
 
-    def save(name: str, step: int, metrics: dict, resumable: bool, weights: torch.nn.Module = model) -> Path:
+    def save(name: str, step: int, metrics: dict, resumable: bool, weights: torch.nn.Module = net) -> Path:
         bad = nonfinite(weights.state_dict())
         if bad:  # a step can turn the weights inf with a finite loss; keep the good checkpoint
             raise diverged(step, f"{len(bad)} weight tensors are not finite, e.g. {bad[0]}")
@@ -238,9 +247,10 @@ def train(cfg: TrainConfig) -> Path:
         os.replace(path.with_suffix(".tmp"), path)  # a crash mid-save leaves the old file
         return path
 
-    dataset = GraspDataset(train_items, train=True, seed=train_seed, max_shift=cfg.max_shift, max_angle=cfg.max_angle)
-    stream = batches(dataset, cfg.batch_size, train_seed, full, cfg.full_share)
-    bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, disable=not cfg.progress,
+    data_seed = train_seed if rank == 0 else [train_seed, rank]  # each process its own batches
+    dataset = GraspDataset(train_items, train=True, seed=data_seed, max_shift=cfg.max_shift, max_angle=cfg.max_angle)
+    stream = batches(dataset, cfg.batch_size, data_seed, full, cfg.full_share)
+    bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, disable=not (cfg.progress and lead),
                desc="train", unit="it")
     model.train()
     tic = time.perf_counter()
@@ -260,18 +270,18 @@ def train(cfg: TrainConfig) -> Path:
             score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
             ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
         losses = fcgn_loss(outputs, matches, deltas, ignore)
-        if not torch.isfinite(losses["loss"]):  # stop before the step spreads it into every weight
+        if not all_agree(torch.isfinite(losses["loss"]), world):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         optimizer.step()
         if ema is not None:
-            ema.update_parameters(model)
+            ema.update_parameters(net)
         record = {"step": step + 1, **{k: v.item() for k, v in losses.items()}, "lr": get_lr(cfg, step)}
         bar.set_postfix(loss=f"{record['loss']:.3f}", cls=f"{record['cls']:.3f}", reg=f"{record['reg']:.4f}")
         history.append(record)  # before best.pt is saved below, so its history ends at its own step
-        if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations:
-            record["val"] = validate(model, anchors, val_items)
+        if lead and ((step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations):
+            record["val"] = validate(net, anchors, val_items)
             if ema is not None:
                 record["val_ema"] = validate(ema.module, anchors, val_items)
             record["images_per_s"] = cfg.batch_size * cfg.eval_every / (time.perf_counter() - tic)
@@ -285,13 +295,51 @@ def train(cfg: TrainConfig) -> Path:
             bar.write(f"step {step + 1}: loss {record['loss']:.3f}  val top-1 {record['val']:.3f}"
                       f"  ({record['images_per_s']:.1f} img/s)")
             tic = time.perf_counter()
-        if cfg.log is not None:
+        if lead and cfg.log is not None:
             with open(cfg.log, "a") as log:
                 log.write(json.dumps(record) + "\n")
-    last = save("last.pt", cfg.iterations, {"val_top1": history[-1].get("val")}, resumable=True)
-    if ema is not None:
-        save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
+    if world > 1:
+        distributed_end(net, world, lead)
+    last = cfg.out / "last.pt"
+    if lead:
+        save("last.pt", cfg.iterations, {"val_top1": history[-1].get("val")}, resumable=True)
+        if ema is not None:
+            save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
     return cfg.out / "best.pt" if best is not None else last
+
+
+def distributed_start(device: torch.device) -> tuple[int, int]:
+    """``(rank, world size)``: one process of ``torchrun --nproc_per_node N`` (its environment
+    says so; gloo on the CPU, NCCL on GPUs), or ``(0, 1)`` for a plain run."""
+    rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    if world > 1 and not torch.distributed.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return rank, world
+
+
+def all_agree(flag: torch.Tensor, world: int) -> bool:
+    """``flag`` on every process (one process's NaN must stop all, or the others wait forever)."""
+    if world > 1:
+        flag = flag.float().reshape(1)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
+    return bool(flag.item())
+
+
+def distributed_end(net: FCGN, world: int, lead: bool) -> None:
+    """Check that every process ends with the same weights (DDP keeps them in step; a
+    difference is a bug, not noise), then leave the process group. The BatchNorm statistics
+    are not compared: DDP hands rank 0's to all at every step, then each updates its own with
+    its batch; the checkpoint holds rank 0's."""
+    digest = hashlib.sha1(b"".join(p.detach().cpu().numpy().tobytes() for p in net.parameters())).hexdigest()
+    digests = [None] * world
+    torch.distributed.all_gather_object(digests, digest)
+    torch.distributed.destroy_process_group()
+    if len(set(digests)) != 1:
+        raise RuntimeError(f"the {world} processes ended with different weights: {digests}")
+    if lead:
+        print(f"weights identical on {world} processes (sha1 {digest[:12]})", flush=True)
 
 
 @torch.no_grad()

@@ -181,3 +181,22 @@ def test_batches_take_the_chosen_share_of_full_images():
     assert {v for batch in seen for v in batch} == set(range(10))  # every image of both pools comes up
     with pytest.raises(ValueError, match="images on both sides"):
         train(TrainConfig(iterations=1, batch_size=2, pretrained=None, progress=False, full_share=0.5))
+
+
+def test_two_processes_train_in_step_and_rank_0_writes_the_checkpoint(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp"
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "grasp_viz.cli",
+                          "train", "--iterations", "3", "--batch-size", "2", "--eval-every", "3", "--no-pretrained",
+                          "--threads", "1", "--no-progress", "--val-fraction", "0", "--out", str(out),
+                          "--log-file", str(tmp_path / "log.jsonl")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "weights identical on 2 processes" in run.stdout  # checked at the end of training, on all ranks
+    assert run.stdout.count("checkpoint: ") == 1
+    checkpoint = torch.load(out / "last.pt", weights_only=True)
+    assert [h["step"] for h in checkpoint["history"]] == [1, 2, 3]
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 3  # one writer
+    assert Detector.load(out / "last.pt").model.backbone_name == "mobilenet_v2"

@@ -768,11 +768,11 @@ class App:
         with self.wake:
             self.wake.notify_all()
 
-    def _header(self, position: str) -> str:
-        """The header line: where the tab is, which model is shown and how far scoring is."""
-        done, unreadable = self.session.progress()
-        total = len(self.session.entries)
-        scoring = f"scored {done} / {total} with {self.session.model}" + (f", {unreadable} unreadable" if unreadable else "")
+    def _header(self, position: str, scored: dict) -> str:
+        """The header line: where the tab is, which model is shown and how far scoring is
+        (counted from the same ``scored`` as the figures drawn with it)."""
+        total, unreadable = len(self.session.entries), len(self.session.failed)
+        scoring = f"scored {len(scored)} / {total} with {self.session.model}" + (f", {unreadable} unreadable" if unreadable else "")
         return f"{position}  ·  model **{self.session.model}**  ·  {scoring}"
 
     def _clear(self, tab: Tab) -> None:
@@ -790,7 +790,7 @@ class App:
         h = tab.handles
         if not ids:
             self._clear(tab)
-            h["position"].content = self._header(f"**No image** under the filter '{view.filter}' yet")
+            h["position"].content = self._header(f"**No image** under the filter '{view.filter}' yet", scored)
             return
         view.index %= len(ids)
         image_id = ids[view.index]
@@ -800,7 +800,7 @@ class App:
             s = session.scored(image_id)  # inference on the first visit
         except CornellFormatError as error:
             self._clear(tab)
-            h["position"].content = self._header(position) + f"\n\n**This image cannot be shown**: {error}"
+            h["position"].content = self._header(position, scored) + f"\n\n**This image cannot be shown**: {error}"
             return
         labels, read_only = session.labels_of(image_id)
         tab.labels = {label.uid: label for label in labels}
@@ -825,7 +825,7 @@ class App:
             notice = ""
             if read_only:
                 notice = f"\n\n**Read-only**: {read_only}"
-            h["position"].content = self._header(position) + notice
+            h["position"].content = self._header(position, scored) + notice
             uids = list(tab.labels)
             shown_sel = view.selected if view.selected is None or view.selected[0] != "gt_pos" \
                 else ("gt_pos", uids.index(view.selected[1]))

@@ -14,6 +14,7 @@ Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both
 
 from __future__ import annotations
 
+import copy
 import statistics
 import time
 from pathlib import Path
@@ -54,12 +55,17 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     items = cornell_items(dataset, dataset.ids)
     rows = []
 
-    # 1. predict end to end vs the backbone alone
+    # 1. predict end to end vs the backbone alone (both in the memory layout predict uses)
     image = items[0].image
-    x = torch.rand(1, 3, 320, 320)
+    x = torch.rand(1, 3, 320, 320).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.model.backbone(x), repeats)
     rows.append(line("1. predict vs backbone (1 image)", "predict", ta, "backbone", tb))
+    # 1b. the same predict with the weights in the default (contiguous) layout
+    plain = Detector(copy.deepcopy(detector.model).to(memory_format=torch.contiguous_format), detector.anchors, {})
+    ta, tb = interleaved(lambda: detector.predict(image), lambda: plain.predict(image), repeats)
+    rows.append(line("1b. predict: channels-last vs not", "channels-last", ta, "contiguous", tb)
+                + f"   ({1 / ta:.1f} vs {1 / tb:.1f} images/s)")
 
     # 2. matching on the GTs of every centre crop
     crops = [torch.from_numpy(center_crop(i.image, i.grasps)[1]).float() for i in items]

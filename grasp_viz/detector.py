@@ -106,7 +106,8 @@ class Detector:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} is not a grasp-viz checkpoint: bad model or anchors ({error})") from error
         load_weights(model, checkpoint, path)
-        model.to(resolve_device(device)).eval()
+        # channels_last: oneDNN's depthwise convolutions run faster in it (bench figure 1b)
+        model.to(resolve_device(device), memory_format=torch.channels_last).eval()
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer")}
         meta["path"] = str(path)
         return cls(model, anchors, meta)
@@ -128,8 +129,9 @@ class Detector:
             raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
         matrix = input_transform(image.shape[:2], full_image)
         net_input = image if full_image else warp_image(image, matrix, OUT_SIZE)
-        device = next(self.model.parameters()).device
-        outputs = self.model(to_tensor(net_input)[None].to(device))
+        conv = next(p for p in self.model.parameters() if p.ndim == 4)  # the input follows the weights' layout
+        layout = torch.channels_last if conv.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+        outputs = self.model(to_tensor(net_input)[None].to(conv.device).contiguous(memory_format=layout))
         outputs = {key: value.float().cpu() if torch.is_tensor(value) else value for key, value in outputs.items()}
         grasps, scores = decode_outputs(outputs, self.anchors)
         grasps = grasps[0].double().numpy()

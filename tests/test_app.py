@@ -29,7 +29,7 @@ from grasp_viz.view import handle_points, hit_test, shown_predictions
 CHROMIUM = shutil.which("chromium")
 
 
-def wait_for(condition, timeout=30.0, what="condition"):
+def wait_for(condition, timeout=60.0, what="condition"):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if condition():

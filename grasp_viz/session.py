@@ -191,11 +191,6 @@ class Session:
         with self._lock:
             return self.scored(id) if (id, self.model) in self._predictions else None
 
-    def progress(self) -> tuple[int, int]:
-        """``(scored, unreadable)`` images for the current model."""
-        with self._lock:
-            return sum((e.id, self.model) in self._predictions for e in self.entries), len(self.failed)
-
     def set_detector(self, detector: Detector, name: str) -> None:
         with self._lock:
             self.detector, self.model = detector, name

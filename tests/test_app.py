@@ -583,7 +583,8 @@ def test_an_unreadable_image_is_marked_skipped_and_told(tmp_path, told):
 
     store = LabelStore(tmp_path / "labels", open_cornell(root))
     with running(Session(open_entries(root), untrained_detector(), labels=store), score=True) as app:
-        wait_for(lambda: app.session.progress() == (29, 1), timeout=120, what="every other image scored")
+        wait_for(lambda: (len(app._scored()), len(app.session.failed)) == (29, 1), timeout=120,
+                 what="every other image scored")
         assert "cannot decode image" in app.session.failed["pcd0004"]
         with raw_tabs(app, 1) as (tab,):
             cid = tab.client.client_id
@@ -731,7 +732,7 @@ def test_values_that_no_control_offers_are_refused(labelled, told):
 def test_after_a_model_switch_every_figure_follows_the_model(labelled):
     app, _ = labelled
     with raw_tabs(app, 1) as (tab,):
-        wait_for(lambda: app.session.progress()[0] == 30, timeout=120, what="scored with the first model")
+        wait_for(lambda: len(app._scored()) == 30, timeout=120, what="scored with the first model")
         wait_for(lambda: "scored 30 / 30 with shipped" in tab.handles["position"].content, what="the header")
         torch.manual_seed(1)
         app._set_model(Detector(FCGN().eval(), AnchorConfig(), {}), "other")

@@ -111,7 +111,7 @@ def test_the_app_shows_and_scores_another_detectors_predictions(tmp_path):
         layers_note = tab.handles["external"].content
         assert "the embedded model's" in layers_note
         assert "predictions for 20 of 30 images; 10 without predictions (first: pcd0020r.png)" in layers_note
-        wait_for(lambda: app.session.progress()[0] == 30, timeout=120, what="every image scored")
+        wait_for(lambda: len(app._scored()) == 30, timeout=120, what="every image scored")
         s = app.session.scored("pcd0003")
         np.testing.assert_allclose(s.prediction.grasps, predictions["pcd0003r.png"].grasps)
         assert s.top1 == 0 and len(s.anchors) == 600  # the embedded model's anchors, for their layers

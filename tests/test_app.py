@@ -354,8 +354,13 @@ def test_retrain_from_the_browser_moves_the_progress_bar_and_changes_the_model(t
         page.get_by_role("button", name="Retrain", exact=True).click()
         wait_for(lambda: app.retrainer.status.state == "running", what="the retrain to start")
         wait_for(lambda: 0 < tab.handles["progress"].value, timeout=120, what="the progress bar to move")
-        wait_for(lambda: app.session.model == "v1 (retrained)", timeout=120, what="the new model")
-        assert tab.handles["model"].value == "v1 (retrained)"
+        # the watch thread sets the model, then each tab's menu, report and comparison: wait for the last
+        def adopted():
+            c = app.comparison
+            return c is not None and tab.handles["fixed"].options == (
+                "-", *(f"fixed {i}" for i in c.fixed()), *(f"broken {i}" for i in c.broken()))
+        wait_for(adopted, timeout=120, what="the new model and its before / after")
+        assert app.session.model == tab.handles["model"].value == "v1 (retrained)"
         assert (tmp_path / "labels" / "models" / "v1" / "last.pt").exists()
         wait_for(lambda: "Retrained → v1" in page.inner_text("body"), what="the result in the page")
         assert "held-out images (object-wise" in tab.handles["compare"].content
@@ -737,9 +742,10 @@ def test_after_a_model_switch_every_figure_follows_the_model(labelled):
         torch.manual_seed(1)
         app._set_model(Detector(FCGN().eval(), AnchorConfig(), {}), "other")
         wait_for(lambda: "model **other**" in tab.handles["position"].content, timeout=120, what="the new model named")
-        wait_for(lambda: "scored 30 / 30 with other" in tab.handles["position"].content, timeout=120,
-                 what="every image scored again")
-        assert tab.shown[1] == "other" and "30 of 30 images scored" in tab.handles["dataset"].content
+        # the header is drawn before the summary in one render: wait for both, not one then assert
+        wait_for(lambda: "scored 30 / 30 with other" in tab.handles["position"].content and
+                 "30 of 30 images scored" in tab.handles["dataset"].content, timeout=120, what="every image scored again")
+        assert tab.shown[1] == "other"
         for e in app.session.entries:  # each image scored by each model (untrained heads: tiny outputs)
             assert not np.array_equal(app.session._predictions[(e.id, "shipped")].deltas,
                                       app.session._predictions[(e.id, "other")].deltas)

@@ -431,14 +431,14 @@ class App:
         if grasp[2] >= MIN_OPENING:  # False for NaN too; the store checks the rest
             self.edit(client_id, lambda store, id: store.add(id, grasp))
 
-    def edit(self, client_id: int, change, id: str | None = None):
+    def edit(self, client_id: int, change, id: str | None = None) -> None:
         """Apply ``change(store, id) -> Change`` to the image on screen (or ``id``) and keep it
         as this tab's undo step. Whatever stops it -- a label another tab changed meanwhile,
         an unreadable corrections file, a grasp the store refuses, a full disk -- is told to
-        the tab; nothing saved before is touched. Returns the change, or ``None``."""
+        the tab; nothing saved before is touched."""
         tab, store = self.tabs[client_id], self.session.labels
         if store is None or tab.shown is None:
-            return None
+            return
         id = tab.shown[0] if id is None else id
         try:
             made = change(store, id)
@@ -450,10 +450,8 @@ class App:
             tab.view.selected = None  # this tab's own edit ends its selection, quietly
             tab.view.undo.setdefault(id, []).append(made)
             tab.view.redo.pop(id, None)
-            return made
         finally:
             self.mark()  # every tab: one of them may show this image
-        return None
 
     def _selected_label(self, client_id: int):
         """The selected label as this tab last drew it, or ``None`` (told when it is gone)."""
@@ -540,6 +538,7 @@ class App:
             id, anchor, _ = queue[0]
             self.show(client_id, id)
             tab.view.selected = ("pred", anchor)
+        self.mark(client_id)
 
     def review_confirm(self, client_id: int) -> None:
         """The reviewed prediction becomes a label; then on to the next one."""
@@ -806,7 +805,7 @@ class App:
         tab.labels = {label.uid: label for label in labels}
         tab.revision = session.revision(image_id)
         scored[image_id] = s
-        entry = session.entry(image_id)
+        entry = session.entry(image_id, labels)  # the same read as tab.labels: rows and uids agree
         sel = view.selected
         if sel is not None and sel[0] == "gt_pos" and sel[1] not in tab.labels:
             view.selected = None

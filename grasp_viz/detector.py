@@ -112,15 +112,18 @@ class Detector:
         meta["path"] = str(path)
         return cls(model, anchors, meta)
 
-    def anchor_boxes(self, image_size: tuple[int, int], full_image: bool = False) -> tuple[np.ndarray, tuple[int, int]]:
-        """``(A, 5)`` this model's anchors in the pixels of an ``(H, W)`` image, and their
-        grid: the geometry ``predict`` decodes from, without running the network (for the
-        anchor and matching layers beside another detector's predictions). The grid is the
-        input over the stride, rounded up, as the backbone's strided convolutions give it."""
+    def grid(self, image_size: tuple[int, int], full_image: bool = False) -> tuple[int, int]:
+        """The ``(H, W)`` feature grid for an image of ``image_size``: the network input over the
+        stride, rounded up, as the backbone's strided convolutions give it."""
         h, w = image_size if full_image else (OUT_SIZE, OUT_SIZE)
-        grid = (math.ceil(h / self.anchors.stride), math.ceil(w / self.anchors.stride))
-        anchors = self.anchors.anchors(grid).double().numpy()
-        return warp_grasps(anchors, invert(input_transform(image_size, full_image))), grid
+        return math.ceil(h / self.anchors.stride), math.ceil(w / self.anchors.stride)
+
+    def anchor_boxes(self, image_size: tuple[int, int], full_image: bool = False) -> np.ndarray:
+        """``(A, 5)`` this model's anchors in the pixels of an ``(H, W)`` image: the geometry
+        ``predict`` decodes from, without running the network (for the anchor and matching
+        layers beside another detector's predictions)."""
+        anchors = self.anchors.anchors(self.grid(image_size, full_image)).double().numpy()
+        return warp_grasps(anchors, invert(input_transform(image_size, full_image)))
 
     @torch.inference_mode()
     def predict(self, image: np.ndarray, full_image: bool = False) -> Prediction:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_viz.data import Item
+from grasp_viz.data import Item, image_hash
 from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
@@ -156,12 +156,15 @@ class Comparison:
 
     def fixed(self) -> list[str]:
         """Wrong before, right after, against the corrected labels."""
-        return [i for i, b, a in zip(self.ids, self.correct["before / corrected"], self.correct["after / corrected"])
-                if a and not b]
+        return self._turned(True)
 
     def broken(self) -> list[str]:
-        return [i for i, b, a in zip(self.ids, self.correct["before / corrected"], self.correct["after / corrected"])
-                if b and not a]
+        """Right before, wrong after, against the corrected labels."""
+        return self._turned(False)
+
+    def _turned(self, to: bool) -> list[str]:
+        before, after = self.correct["before / corrected"], self.correct["after / corrected"]
+        return [i for i, b, a in zip(self.ids, before, after) if a == to and b != to]
 
     def text(self) -> str:
         n = len(self.ids)
@@ -185,6 +188,5 @@ def before_after(old: Detector, new: Detector, store: LabelStore, ids: list[str]
     labels = {"original": [data[i].pos for i in ids], "corrected": [store.corrected(i) for i in ids]}
     correct = {f"{name} / {kind}": evaluate_items(model, [Item(i, images[i], g) for i, g in zip(ids, grasps)]).correct()
                for name, model in (("before", old), ("after", new)) for kind, grasps in labels.items()}
-    trained = set(old.meta.get("ids", {}).get("train", []))
-    same_root = Path(old.meta.get("config", {}).get("dataset", "")).resolve() == Path(data.root).resolve()
-    return Comparison(list(ids), split, correct, len(trained & set(ids)) if same_root else 0)
+    trained = set(old.meta.get("trained_on", []))  # by their pixels, as `eval` recognises them
+    return Comparison(list(ids), split, correct, sum(image_hash(images[i]) in trained for i in ids))

@@ -71,7 +71,7 @@ def score(detector: Detector, prediction: Prediction, image_size, gts: np.ndarra
     gts = np.zeros((0, 5)) if gts is None else gts
     anchors = prediction.anchors
     if anchors is None:  # another detector's: the anchor layers are the embedded model's
-        anchors, _ = detector.anchor_boxes(image_size, full_image)
+        anchors = detector.anchor_boxes(image_size, full_image)
     # The GTs where the network sees them, for the matching (as in training).
     net_gts = torch.from_numpy(warp_grasps(gts, input_transform(image_size, full_image))).float()
     return Scored(
@@ -89,8 +89,7 @@ def external_prediction(detector: Detector, predictions: Predictions | None, ima
     """Another detector's grasps of one image as a ``Prediction`` (none: an empty one)."""
     grasps = np.zeros((0, 5)) if predictions is None else predictions.grasps
     scores = np.zeros(0) if predictions is None else predictions.scores
-    _, grid = detector.anchor_boxes(image_size, full_image)
-    return Prediction(grasps, scores, None, None, np.ones(len(grasps), bool), grid)
+    return Prediction(grasps, scores, None, None, np.ones(len(grasps), bool), detector.grid(image_size, full_image))
 
 
 class Session:
@@ -157,12 +156,14 @@ class Session:
         except CornellFormatError as error:
             return originals, str(error)
 
-    def entry(self, id: str) -> Entry:
-        """The image with its corrected positives (the originals if its corrections are corrupt)."""
+    def entry(self, id: str, labels: list[Label] | None = None) -> Entry:
+        """The image with its corrected positives (the originals if its corrections are corrupt);
+        ``labels``: its ``labels_of`` when the caller has read them already, so that the
+        positives are the same, in the same order, as the labels it holds."""
         entry = self.entries[self.index_of[id]]
         if self.labels is None or entry.pos is None:
             return entry
-        labels, _ = self.labels_of(id)
+        labels = self.labels_of(id)[0] if labels is None else labels
         return replace(entry, pos=np.array([label.grasp for label in labels], float).reshape(-1, 5))
 
     def scored(self, id: str) -> Scored:

@@ -87,3 +87,14 @@ def test_eval_recognises_training_images_by_content_under_any_path(cornell_root,
     assert "warning: 90 of these 100 images were in the checkpoint's training set" in capsys.readouterr().err
     assert main(["eval"]) == 0  # the demo set joined training whole
     assert "warning: 30 of these 30 images" in capsys.readouterr().err
+
+
+def test_the_card_counts_the_training_images_the_checkpoint_records(shipped, crops_root):
+    from grasp_viz.crops import open_crops
+
+    crops = len(open_crops(crops_root))
+    recorded = len(shipped.meta["trained_on"])
+    # the recipe's training side: folder 01 less its validation part, the demo set, the crops
+    assert recorded == len(shipped.meta["ids"]["train"]) + len(open_cornell(DEMO_ROOT)) + crops
+    card = " ".join(CARD.replace(",", "").split())
+    assert f"lists its {recorded} training images" in card and f"the {crops} crops" in card

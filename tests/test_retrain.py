@@ -5,7 +5,7 @@ import torch
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
-from grasp_viz.data import cornell_items
+from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
@@ -41,7 +41,8 @@ def test_a_failed_retrain_reports_the_childs_own_error(tmp_path):
 def test_before_after_scores_held_out_images_and_lists_what_changed(tmp_path):
     store = LabelStore(tmp_path, open_cornell(DEMO_ROOT))
     torch.manual_seed(0)
-    old = Detector(FCGN().eval(), AnchorConfig(), {"ids": {"train": ["pcd0003"]}, "config": {"dataset": str(DEMO_ROOT)}})
+    copy = store.dataset.load_image("pcd0003")  # the model before was trained on this image, by its pixels
+    old = Detector(FCGN().eval(), AnchorConfig(), {"trained_on": [image_hash(copy)]})
     torch.manual_seed(3)
     new = Detector(FCGN().eval(), AnchorConfig(), {})
     ids = ["pcd0003", "pcd0004", "pcd0005", "pcd0006"]

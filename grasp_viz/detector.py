@@ -7,6 +7,11 @@ runs the fully convolutional network on the whole image instead (640 x 480 -> 20
 Of the decoded candidates, the paper keeps only those whose four corners lie inside the
 network input (``Prediction.inside``) and takes the best-scoring one as the top-1 grasp.
 There is no NMS for Cornell's top-1 protocol.
+
+Test-time augmentation (``tta=True``, not in the paper): the network also sees its input turned
+and mirrored (the 8 symmetries of the square crop, the 4 flips of a full image: each moves
+pixels onto pixels), and each plain candidate's score becomes the views' vote (``vote``). It
+re-ranks the plain candidates and moves none of them.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -25,7 +31,7 @@ from grasp_viz.augment import OUT_SIZE, center_transform, invert, warp_grasps, w
 from grasp_viz.coder import decode
 from grasp_viz.cornell import check_regular_file
 from grasp_viz.data import to_tensor
-from grasp_viz.geometry import grasps_to_corners
+from grasp_viz.geometry import angle_difference, grasps_to_corners, jaccard
 from grasp_viz.network import FCGN
 from grasp_viz.paths import MODEL_DIR
 
@@ -64,6 +70,53 @@ def input_transform(image_size: tuple[int, int], full_image: bool = False) -> np
     return np.array([[1.0, 0, 0], [0, 1.0, 0]]) if full_image else center_transform(image_size, OUT_SIZE)
 
 
+# Two candidates of different views agree when they are the same grasp by a rule twice as strict as
+# the benchmark's (Jaccard > 25 %, angle < 30 deg): the vote should tell the grasp found from its
+# near misses 10-25 px away, which the benchmark's rule would count as one.
+AGREE_JACCARD = 0.5
+AGREE_ANGLE = 15.0  # degrees
+VOTERS = 20  # each view votes with its best candidates inside the input
+
+
+def vote(grasps: np.ndarray, scores: np.ndarray, inside: np.ndarray, voters: int = VOTERS) -> np.ndarray:
+    """The test-time-augmentation score of view 0's candidates.
+
+    A candidate's vote is the mean over the V views of the best score among that view's
+    ``voters`` best candidates inside the input that agree with it (``AGREE_JACCARD``,
+    ``AGREE_ANGLE``), 0 for a view with none; view 0 votes with the candidate's own score. A
+    grasp that every view finds keeps its score; one that only the plain view likes keeps 1/V.
+
+    Args:
+        grasps: ``(V, A, 5)`` every view's decoded candidates, all in the same pixels.
+        scores: ``(V, A)`` P(graspable); inside: ``(V, A)`` bool.
+    Returns:
+        ``(A,)`` float64.
+    """
+    total = np.array(scores[0], dtype=np.float64)
+    for view in range(1, len(grasps)):
+        candidates = np.flatnonzero(inside[view])
+        best = candidates[np.argsort(-scores[view][candidates], kind="stable")[:voters]]
+        agree = ((jaccard(grasps[0], grasps[view][best]) > AGREE_JACCARD)
+                 & (angle_difference(grasps[0][:, None, 4], grasps[view][best][None, :, 4]) < AGREE_ANGLE))
+        total += np.where(agree, scores[view][best][None, :], 0.0).max(axis=1, initial=0.0)
+    return total / len(grasps)
+
+
+def tta_views(input_size: tuple[int, int]) -> list[np.ndarray]:
+    """``(2, 3)`` maps of an ``(H, W)`` network input onto itself, the identity first: the 8
+    turns by multiples of 90 deg about its centre, each mirrored left-right or not, of a square
+    input; of another, the turns by 0 and 180 deg (90 would not keep its shape): its 4 flips."""
+    h, w = input_size
+    centre = np.array([(w - 1) / 2, (h - 1) / 2])
+    views = []
+    for turn in (0, 90, 180, 270) if h == w else (0, 180):
+        cos, sin = round(math.cos(math.radians(turn))), round(math.sin(math.radians(turn)))
+        for mirror in (1.0, -1.0):
+            linear = np.diag([mirror, 1.0]) @ np.array([[cos, sin], [-sin, cos]], dtype=np.float64)
+            views.append(np.hstack([linear, (centre - linear @ centre)[:, None]]))
+    return views
+
+
 @dataclass(frozen=True)
 class Prediction:
     """Every anchor's decoded grasp for one image, in original-image pixels (A anchors).
@@ -93,11 +146,13 @@ class Detector:
     model: FCGN
     anchors: AnchorConfig
     meta: dict  # the checkpoint's config, metrics and version, for display
+    tta: bool = False  # test-time augmentation: scores are the views' votes (``vote``)
 
     @classmethod
-    def load(cls, path: str | Path | None = None, device: str = "cpu") -> "Detector":
+    def load(cls, path: str | Path | None = None, device: str = "cpu", tta: bool = False) -> "Detector":
         """Load a checkpoint written by ``grasp-viz train`` (default: the shipped model) onto
-        ``device`` (see ``resolve_device``), whichever device it was trained on."""
+        ``device`` (see ``resolve_device``), whichever device it was trained on; ``tta``: see
+        the module's docstring."""
         path = Path(path) if path is not None else DEFAULT_CHECKPOINT
         checkpoint = read_checkpoint(path)
         try:
@@ -110,7 +165,7 @@ class Detector:
         model.to(resolve_device(device), memory_format=torch.channels_last).eval()
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer")}
         meta["path"] = str(path)
-        return cls(model, anchors, meta)
+        return cls(model, anchors, meta, tta)
 
     def grid(self, image_size: tuple[int, int], full_image: bool = False) -> tuple[int, int]:
         """The ``(H, W)`` feature grid for an image of ``image_size``: the network input over the
@@ -132,24 +187,30 @@ class Detector:
             raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
         matrix = input_transform(image.shape[:2], full_image)
         net_input = image if full_image else warp_image(image, matrix, OUT_SIZE)
+        h, w = net_input.shape[:2]
+        views = tta_views((h, w))[:8 if self.tta else 1]
+        # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
+        batch = torch.stack([to_tensor(cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST))
+                             for view in views])
         conv = next(p for p in self.model.parameters() if p.ndim == 4)  # the input follows the weights' layout
         layout = torch.channels_last if conv.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
-        outputs = self.model(to_tensor(net_input)[None].to(conv.device).contiguous(memory_format=layout))
+        outputs = self.model(batch.to(conv.device).contiguous(memory_format=layout))
         outputs = {key: value.float().cpu() if torch.is_tensor(value) else value for key, value in outputs.items()}
         grasps, scores = decode_outputs(outputs, self.anchors)
-        grasps = grasps[0].double().numpy()
-        h, w = net_input.shape[:2]
-        corners = grasps_to_corners(grasps)
+        grasps, scores = grasps.double().numpy(), scores.double().numpy()  # (V, A, 5), (V, A)
+        corners = grasps_to_corners(grasps.reshape(-1, 5)).reshape(len(views), -1, 4, 2)
         # Corners may touch the border of the input's pixel area, [-0.5, size - 0.5].
-        inside = ((corners >= -0.5) & (corners <= np.array([w, h]) - 0.5)).all(axis=(1, 2))
+        inside = ((corners >= -0.5) & (corners <= np.array([w, h]) - 0.5)).all(axis=(2, 3))  # (V, A)
+        for v in range(1, len(views)):  # into the plain input's pixels
+            grasps[v] = warp_grasps(grasps[v], invert(views[v]))
         back = invert(matrix)
         anchors = self.anchors.anchors(outputs["grid"]).double().numpy()
         return Prediction(
-            grasps=warp_grasps(grasps, back),
-            scores=scores[0].double().numpy(),
+            grasps=warp_grasps(grasps[0], back),
+            scores=vote(grasps, scores, inside) if self.tta else scores[0],
             anchors=warp_grasps(anchors, back),
             deltas=outputs["deltas"][0].double().numpy(),
-            inside=inside,
+            inside=inside[0],
             grid=outputs["grid"],
         )
 

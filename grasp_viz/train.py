@@ -78,7 +78,9 @@ class TrainConfig:
     lr: float = 3e-4
     momentum: float = 0.9  # SGD only
     weight_decay: float = 5e-4
-    schedule: str = "inverse"  # "inverse": lr / (1 + gamma * step), as the paper-era code; or "cosine"
+    # "cosine" to 0 at the last step: the weights shipped are annealed ones. "inverse", lr / (1 +
+    # gamma * step) as the paper-era code, halves the lr by step 5,000 and never anneals.
+    schedule: str = "cosine"
     gamma: float = 2e-4
     warmup: int = 50  # linear warm-up steps: SGD at full lr on fresh heads can diverge
     eval_every: int = 200

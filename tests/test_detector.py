@@ -6,7 +6,7 @@ import torch
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
-from grasp_viz.detector import Detector, Prediction, checkpoint_dict, decode_outputs, read_checkpoint
+from grasp_viz.detector import Detector, Prediction, checkpoint_dict, decode_outputs, read_checkpoint, tta_views, vote
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 
@@ -135,3 +135,69 @@ def test_predict_on_a_device_gives_the_cpus_answer():
     a, b = Detector.load(device="cpu").predict(image), Detector.load(device=device).predict(image)
     np.testing.assert_allclose(a.grasps, b.grasps, atol=1e-3)
     np.testing.assert_allclose(a.scores, b.scores, atol=1e-4)
+
+
+def test_tta_views_are_the_symmetries_that_keep_the_pixel_grid():
+    for size, count in (((4, 4), 8), ((3, 5), 4)):
+        h, w = size
+        views = tta_views(size)
+        assert len(views) == count
+        np.testing.assert_array_equal(views[0], [[1, 0, 0], [0, 1, 0]])
+        pixels = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 2).astype(float)
+        images = set()
+        for view in views:
+            moved = pixels @ view[:, :2].T + view[:, 2]
+            # every pixel centre lands on a pixel centre, and no two on the same one
+            assert sorted(map(tuple, moved.round(9))) == sorted(map(tuple, pixels))
+            images.add(tuple(map(tuple, moved.round(9))))
+        assert len(images) == count  # all different
+    # the square's turn by 90 deg: the top-left corner goes to a neighbouring corner, not the opposite
+    corner = tta_views((4, 4))[2][:, :2] @ [0, 0] + tta_views((4, 4))[2][:, 2]
+    assert tuple(corner) in {(0.0, 3.0), (3.0, 0.0)}
+
+
+def test_vote_rewards_the_grasp_every_view_finds():
+    # View 0: a (score 0.6) and b (0.8), 100 px apart. View 1 finds a again (a twin turned 5
+    # deg, 0.7) and something far away (0.9), nothing like b.
+    a, b = [100, 100, 40, 20, 0], [200, 100, 40, 20, 0]
+    grasps = np.array([[a, b], [[101, 100, 40, 20, 5], [300, 300, 40, 20, 0]]], float)
+    scores = np.array([[0.6, 0.8], [0.7, 0.9]])
+    inside = np.ones((2, 2), bool)
+    np.testing.assert_allclose(vote(grasps, scores, inside), [(0.6 + 0.7) / 2, (0.8 + 0) / 2])
+    # a twin turned 20 deg (>= 15) or a candidate outside the input does not vote
+    turned = grasps.copy()
+    turned[1, 0, 4] = 20
+    np.testing.assert_allclose(vote(turned, scores, inside), [0.3, 0.4])
+    np.testing.assert_allclose(vote(grasps, scores, np.array([[1, 1], [0, 1]], bool)), [0.3, 0.4])
+
+
+class BrightCells(torch.nn.Module):
+    """A stand-in network: every anchor's P(graspable) is its cell's mean brightness; no offsets."""
+
+    def __init__(self, k=6):
+        super().__init__()
+        self.k, self.weight = k, torch.nn.Parameter(torch.zeros(1, 1, 1, 1))  # a conv weight for the layout
+
+    def forward(self, x):
+        cells = torch.nn.functional.avg_pool2d(x.mean(1, keepdim=True), 32)  # (B, 1, 10, 10)
+        p = cells.flatten(1).repeat_interleave(self.k, 1).clamp(1e-4, 1 - 1e-4)  # (B, 600)
+        logits = torch.stack([torch.zeros_like(p), torch.log(p / (1 - p))], -1)
+        return {"deltas": torch.zeros(len(x), p.shape[1], 5), "logits": logits, "grid": (10, 10)}
+
+
+def test_tta_maps_every_view_back_onto_the_plain_input():
+    # A bright cell at column 2, row 6 of the crop: in each turned or mirrored view it sits in
+    # another cell, and only when that view's candidates are mapped back does it vote for the
+    # plain view's anchors of cell (2, 6). Its 6 anchors are closed under the views (+-15, 45, 75).
+    image = np.full((480, 640, 3), 20, np.uint8)
+    image[80 + 6 * 32:80 + 7 * 32, 160 + 2 * 32:160 + 3 * 32] = 255
+    plain = Detector(BrightCells(), AnchorConfig(), {}).predict(image)
+    tta = Detector(BrightCells(), AnchorConfig(), {}, tta=True).predict(image)
+    np.testing.assert_array_equal(tta.grasps, plain.grasps)
+    np.testing.assert_array_equal(tta.inside, plain.inside)
+    cell = slice((6 * 10 + 2) * 6, (6 * 10 + 2) * 6 + 6)
+    np.testing.assert_allclose(tta.scores[cell], plain.scores[cell], rtol=1e-5)  # every view agrees
+    # a dim anchor can only lose: another view votes for it with its own twin's equal score, or not at all
+    dim = plain.scores < 0.5
+    assert np.all(tta.scores[dim] < plain.scores[dim] + 1e-9)
+    assert tta.order()[0] // 6 == 6 * 10 + 2

@@ -35,7 +35,8 @@ def test_split_ids_without_a_fold_trains_on_all_but_validation():
 
 
 def test_learning_rate_schedule_by_hand():
-    cfg = TrainConfig(lr=0.002, warmup=10, gamma=2e-4, iterations=1000)
+    assert TrainConfig().schedule == "cosine"  # annealed by default
+    cfg = TrainConfig(lr=0.002, warmup=10, gamma=2e-4, iterations=1000, schedule="inverse")
     assert get_lr(cfg, 0) == pytest.approx(0.0002)
     assert get_lr(cfg, 9) == pytest.approx(0.002)
     assert get_lr(cfg, 5000) == pytest.approx(0.002 / 2)  # 1 + 2e-4 * 5000 = 2

@@ -3,6 +3,7 @@
 Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both alike:
 
 1. end-to-end ``Detector.predict`` (crop, network, decode, map back) vs the backbone alone;
+   1b. in channels-last vs contiguous memory; 1c. with test-time augmentation vs without;
 2. the paper's matching vs IoU matching (rotated Jaccard >= 0.5 with shapely) on the GTs of
    the dataset's centre crops;
 3. scoring a whole dataset with the rectangle metric (Tables I and II) vs one image;
@@ -10,13 +11,20 @@ Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both
    of the network alone on a fixed batch;
 5. the browser tool's slider change and image switch (server side), every prediction drawn;
 6. with ``--retrain``: a fine-tuning epoch and the tool's default retrain, as child processes.
+
+``--scale N [N ...]`` instead measures the tool at dataset scale (``scale_timings``) on
+generated Cornell-format sets of N images: open time, first image, scoring throughput,
+resident memory, and the reopen with every prediction read back from the disk cache.
 """
 
 from __future__ import annotations
 
 import copy
+import os
+import shutil
 import statistics
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +74,10 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     ta, tb = interleaved(lambda: detector.predict(image), lambda: plain.predict(image), repeats)
     rows.append(line("1b. predict: channels-last vs not", "channels-last", ta, "contiguous", tb)
                 + f"   ({1 / ta:.1f} vs {1 / tb:.1f} images/s)")
+    # 1c. test-time augmentation (8 views and their vote) vs the plain predict
+    voted = Detector(detector.model, detector.anchors, {}, tta=True)
+    ta, tb = interleaved(lambda: voted.predict(image), lambda: detector.predict(image), max(3, repeats // 4))
+    rows.append(line("1c. predict: --tta vs plain", "tta", ta, "plain", tb))
 
     # 2. matching on the GTs of every centre crop
     crops = [torch.from_numpy(center_crop(i.image, i.grasps)[1]).float() for i in items]
@@ -130,7 +142,7 @@ def app_timings(dataset_root: Path, detector: Detector, repeats: int) -> list[st
                                  camera=SimpleNamespace(), client_id=0)
         tab = Tab(client)
         app.tabs[0] = tab
-        app._build_panel(tab)
+        app.build_panel(tab)
         tab.view.score_threshold, tab.view.top_k = 0.0, 2000  # every prediction
         app.render(tab)
         drawn = len(tab.drawn["pred"][1])
@@ -178,12 +190,106 @@ def retrain_timings(dataset_root: Path, checkpoint: Path) -> list[str]:
     return rows
 
 
-def main(dataset_root: Path, checkpoint: Path | None, repeats: int, threads: int, retrain: bool = False) -> None:
+SCENES = 30  # distinct scenes of a scale set: the demo generator's, each linked under many ids
+
+
+def scale_set(root: Path, n: int) -> None:
+    """A flat Cornell-format set of ``n`` images in ``root`` (ids ``pcd00000`` ...): the demo
+    generator's first ``SCENES`` scenes (640 x 480, with their labels), written once each and
+    hard-linked under the other ids -- ``n`` files to list, parse and decode, in seconds and
+    without ``n`` times the disk."""
+    from grasp_viz import demo
+
+    scenes = root / "scenes"
+    demo.generate(scenes, n_images=min(n, SCENES))
+    for i in range(n):
+        for suffix in ("r.png", "cpos.txt", "cneg.txt"):
+            os.link(scenes / f"pcd{i % SCENES:04d}{suffix}", root / f"pcd{i:05d}{suffix}")
+    shutil.rmtree(scenes)
+
+
+def resident_mb() -> float:
+    """This process's resident memory now (Linux ``VmRSS``), MB."""
+    status = Path("/proc/self/status").read_text()
+    return int(next(line for line in status.splitlines() if line.startswith("VmRSS:")).split()[1]) / 1024
+
+
+def scale_timings(sizes: list[int], detector: Detector, score_limit: int) -> Iterator[str]:
+    """For each size: open the set (list, parse every label file, read every PNG header) and
+    build the session; show the first image (decode, inference, scoring); score the first
+    ``score_limit`` images as the background scorer does (``Session.result``), filling the
+    disk cache; then reopen as a new process would (new session, same cache) and read those
+    results back, with ``scored`` timed beside it (the full per-image comparison the app
+    draws from). Resident memory after each step. Yields three lines per size, as measured."""
+    import tempfile
+
+    from grasp_viz.session import Session, open_entries
+
+    runs = []
+    predict = detector.predict
+    counted = copy.copy(detector)
+    counted.predict = lambda *args, **kwargs: runs.append(1) or predict(*args, **kwargs)
+    for n in sizes:
+        with tempfile.TemporaryDirectory() as folder:
+            root, cache = Path(folder) / "data", Path(folder) / "cache"
+            root.mkdir()
+            tic = time.perf_counter()
+            scale_set(root, n)
+            made = time.perf_counter() - tic
+            rss = [resident_mb()]
+            tic = time.perf_counter()
+            session = Session(open_entries(root), counted, cache_dir=cache)
+            opened = time.perf_counter() - tic
+            tic = time.perf_counter()
+            first = session.entries[0].id
+            session.image(first)
+            session.scored(first)
+            shown = time.perf_counter() - tic
+            rss.append(resident_mb())
+            ids = [e.id for e in session.entries[:score_limit]]
+            tic = time.perf_counter()
+            for id in ids:
+                session.result(id)
+            scoring = time.perf_counter() - tic
+            rss.append(resident_mb())
+            del session
+            before = len(runs)
+            tic = time.perf_counter()
+            reopened = Session(open_entries(root), counted, cache_dir=cache)
+            reopen_open = time.perf_counter() - tic
+            tic = time.perf_counter()
+            for id in ids:
+                reopened.result(id)
+            hit = (time.perf_counter() - tic) / len(ids)
+            tic = time.perf_counter()
+            for id in ids:
+                reopened.scored(id)
+            full = (time.perf_counter() - tic) / len(ids)
+            rss.append(resident_mb())
+            yield (f"7. scale, {n} images (made in {made:.1f} s): open {opened:.2f} s, first image shown "
+                   f"{shown:.2f} s; scoring {len(ids) / scoring:.1f} images/s over {len(ids)}")
+            yield (f"{'':<4}reopen: open {reopen_open:.2f} s, cache hits {1e3 * hit:.2f} ms/image "
+                   f"(scored: {1e3 * full:.2f} ms/image), network runs {len(runs) - before}; the {n} images "
+                   f"at those rates: scoring {n * scoring / len(ids):.0f} s, reopen {n * hit:.1f} s")
+            yield (f"{'':<4}resident memory: {rss[0]:.0f} MB before opening, {rss[1]:.0f} MB with the first "
+                   f"image, {rss[2]:.0f} MB after scoring, {rss[3]:.0f} MB after the reopen")
+            del reopened
+
+
+def main(dataset_root: Path, checkpoint: Path | None, repeats: int, threads: int, retrain: bool = False,
+         scale: list[int] | None = None, score_limit: int = 200) -> None:
     if checkpoint is None and not DEFAULT_CHECKPOINT.exists():
         print("no checkpoint: timing an untrained MobileNetV2 FCGN (same work per image)")
         detector = Detector(FCGN().eval(), AnchorConfig(), {})
     else:
         detector = Detector.load(checkpoint)
+    if scale:
+        torch.set_num_threads(threads)
+        print(f"grasp-viz bench --scale {' '.join(map(str, scale))} ({threads} threads, "
+              f"scoring the first {score_limit} images of each)")
+        for row in scale_timings(scale, detector, score_limit):
+            print(row, flush=True)
+        return
     print(f"grasp-viz bench on {dataset_root} ({threads} threads, medians of {repeats} interleaved runs)")
     for row in run(open_cornell(dataset_root), detector, repeats, threads=threads):
         print(row, flush=True)

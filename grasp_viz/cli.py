@@ -71,11 +71,35 @@ def cmd_tune(args: argparse.Namespace) -> None:
     print(report(tune(cfg, args.only)))
 
 
-def cmd_eval(args: argparse.Namespace) -> None:
-    from grasp_viz.data import cornell_items, image_hash
+def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None, predictions: Path | None):
+    """One model scored for ``eval``: a checkpoint, or another detector's predictions file
+    (then no network runs); its warnings go to stderr."""
+    from grasp_viz.data import image_hash
     from grasp_viz.detector import Detector
     from grasp_viz.evaluate import evaluate_items, evaluate_predictions
     from grasp_viz.predictions import coverage, load_predictions, matched
+
+    if predictions is not None:
+        loaded = load_predictions(predictions)
+        names = [dataset[item.id].image_path.name for item in items]
+        print(f"grasp-viz eval: {coverage(*matched(loaded, names, predictions), len(names))}", file=sys.stderr)
+        return evaluate_predictions(items, loaded, names)
+    detector = Detector.load(checkpoint, args.device, args.tta)
+    if "trained_on" not in detector.meta:
+        print("grasp-viz eval: warning: this checkpoint does not record its training images: "
+              f"it may have been trained on some of these ({detector.meta['path']})", file=sys.stderr)
+    else:  # recognised by their pixels: another path or copy of a training image is still one
+        trained = set(detector.meta["trained_on"])
+        seen = sum(image_hash(item.image) in trained for item in items)
+        if seen:
+            print(f"grasp-viz eval: warning: {seen} of these {len(items)} images were in the checkpoint's "
+                  f"training set ({detector.meta['path']})", file=sys.stderr)
+    return evaluate_items(detector, items, full_image=args.full_image)
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    from grasp_viz.compare import Comparison, is_predictions_file
+    from grasp_viz.data import cornell_items
     from grasp_viz.train import TrainConfig, split_ids
 
     dataset = open_cornell(args.dataset)
@@ -84,27 +108,16 @@ def cmd_eval(args: argparse.Namespace) -> None:
         cfg = TrainConfig(dataset=args.dataset, split=args.split, fold=args.fold, folds=args.folds,
                           objects=args.objects, seed=args.seed, val_fraction=0)
         ids = split_ids(cfg, ids)[2]
-    if args.predictions is not None:  # another detector's: no network runs
-        predictions = load_predictions(args.predictions)
-        names = [dataset[i].image_path.name for i in ids]
-        print(f"grasp-viz eval: {coverage(*matched(predictions, names, args.predictions), len(names))}",
-              file=sys.stderr)
-        result = evaluate_predictions(cornell_items(dataset, ids), predictions, names)
+    items = cornell_items(dataset, ids)
+    result = evaluation(args, dataset, items, args.checkpoint, args.predictions)
+    if args.compare is None:
         print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
         return
-    detector = Detector.load(args.checkpoint, args.device)
-    items = cornell_items(dataset, ids)
-    if "trained_on" not in detector.meta:
-        print("grasp-viz eval: warning: this checkpoint does not record its training images: "
-              "it may have been trained on some of these", file=sys.stderr)
-    else:  # recognised by their pixels: another path or copy of a training image is still one
-        trained = set(detector.meta["trained_on"])
-        seen = sum(image_hash(item.image) in trained for item in items)
-        if seen:
-            print(f"grasp-viz eval: warning: {seen} of these {len(ids)} images were in the checkpoint's "
-                  "training set", file=sys.stderr)
-    result = evaluate_items(detector, items, full_image=args.full_image)
-    print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
+    other = evaluation(args, dataset, items, *((None, args.compare) if is_predictions_file(args.compare)
+                                               else (args.compare, None)))
+    comparison = Comparison(result.ids, result.overlaps, other.overlaps)
+    name_a, name_b = str(args.predictions or args.checkpoint or "the shipped model"), str(args.compare)
+    print(json.dumps(comparison.to_json(name_a, name_b), indent=1) if args.json else comparison.report(name_a, name_b))
 
 
 def cmd_predict(args: argparse.Namespace) -> None:
@@ -112,7 +125,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
     from grasp_viz.detector import Detector
     from grasp_viz.geometry import grasps_to_corners
 
-    detector = Detector.load(args.checkpoint, args.device)
+    detector = Detector.load(args.checkpoint, args.device, args.tta)
     images = []
     for path in [image for path in args.paths for image in list_images(path)]:
         prediction = detector.predict(load_image(path), full_image=args.full_image)
@@ -143,17 +156,22 @@ def cmd_serve(args: argparse.Namespace) -> None:
     from grasp_viz.app import serve
 
     serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels, args.predictions,
-          device=args.device)
+          device=args.device, tta=args.tta)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
     from grasp_viz.bench import main as bench
 
-    bench(args.dataset, args.checkpoint, args.repeats, args.threads, args.retrain)
+    bench(args.dataset, args.checkpoint, args.repeats, args.threads, args.retrain, args.scale, args.score_limit)
 
 
 def device_option(p) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when there is a GPU, else the CPU), cpu or cuda[:N]")
+
+
+def tta_option(p) -> None:
+    p.add_argument("--tta", action="store_true", help="test-time augmentation: rank the candidates by the vote "
+                   "of the input turned and mirrored (8 views, 8x the network's time; not in the paper)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -195,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--batch-size", type=int)
         p.add_argument("--optimizer", choices=["adamw", "sgd"], help="default adamw (see grasp_viz/train.py)")
         p.add_argument("--lr", type=float)
-        p.add_argument("--schedule", choices=["inverse", "cosine"])
+        p.add_argument("--schedule", choices=["cosine", "inverse"], help="learning rate: cosine to 0 (default) "
+                       "or the paper-era lr / (1 + gamma * step)")
         p.add_argument("--momentum", type=float)
         p.add_argument("--weight-decay", type=float)
         p.add_argument("--val-fraction", type=float, help="share of the training images held out for validation")
@@ -239,9 +258,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="default: the shipped model in model/")
     p.add_argument("--predictions", type=Path, metavar="FILE",
                    help="score another detector's predictions (the JSON that predict writes) instead of a model")
+    p.add_argument("--compare", type=Path, metavar="CHECKPOINT_OR_PREDICTIONS",
+                   help="also score model B, a checkpoint or a predictions .json, and compare them image by image "
+                   "(fixed / broken by B, Tables I and II of both, sign test)")
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     device_option(p)
+    tta_option(p)
     p.set_defaults(run=cmd_eval)
 
     p = sub.add_parser("predict", help="predict grasps on images or folders, as JSON")
@@ -251,6 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
     p.add_argument("--top", type=int, default=10, help="grasps per image, best first (0: all)")
     device_option(p)
+    tta_option(p)
     p.set_defaults(run=cmd_predict)
 
     p = sub.add_parser("serve", help="the browser tool (viser): browse images, labels, anchors, predictions")
@@ -265,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--predictions", type=Path, metavar="FILE",
                    help="show another detector's predictions (the JSON that predict writes) instead of the model's")
     device_option(p)
+    tta_option(p)
     p.set_defaults(run=cmd_serve)
 
     p = sub.add_parser("bench", help="speed figures: medians and ratios measured side by side")
@@ -273,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=20, help="timed runs per measurement")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--retrain", action="store_true", help="also time a fine-tuning epoch and the default retrain")
+    p.add_argument("--scale", type=int, nargs="+", metavar="N",
+                   help="instead: the tool on generated sets of N images (open, first image, scoring, memory, reopen)")
+    p.add_argument("--score-limit", type=int, default=200, metavar="M",
+                   help="with --scale: images scored (and read back on the reopen) per set")
     p.set_defaults(run=cmd_bench)
     return parser
 

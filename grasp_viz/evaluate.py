@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from grasp_viz.causes import Cause, cause_counts, failure_cause
 from grasp_viz.data import Item
 from grasp_viz.detector import Detector
 from grasp_viz.metric import Overlap, accuracy, paper_tables, top1_overlaps
@@ -22,6 +23,8 @@ class Evaluation:
     top1: np.ndarray  # (n, 5) top-1 grasp per image, original pixels
     scores: np.ndarray  # (n,) its score
     overlaps: list[Overlap]  # per image, the top-1 against every GT
+    inside: np.ndarray  # (n,) bool: the top-1 lies inside the network input
+    gts: list[np.ndarray]  # per image, its (G, 5) GTs
 
     @property
     def accuracy(self) -> float:
@@ -37,19 +40,26 @@ class Evaluation:
     def tables(self) -> dict:
         return paper_tables(self.overlaps)
 
+    def causes(self, jaccard_threshold=0.25, angle_threshold=30.0) -> list[Cause | None]:
+        """Per image, why its top-1 fails (``causes.failure_cause``); ``None`` where it passes."""
+        return [failure_cause(t if np.isfinite(t).all() else None, s, i, g, o, jaccard_threshold, angle_threshold)
+                for t, s, i, g, o in zip(self.top1, self.scores, self.inside, self.gts, self.overlaps)]
+
     def to_json(self) -> dict:
-        tables = self.tables()
+        tables, causes = self.tables(), self.causes()
         return {
             "images": len(self.ids),
             "accuracy": self.accuracy,
             "table_i_jaccard_at_30deg": {f"{j:.2f}": v for j, v in tables["jaccard"].items()},
             "table_ii_angle_at_25pct": {f"{a:g}": v for a, v in tables["angle"].items()},
             "failures": self.failures(),
+            "causes": cause_counts(causes),
             "per_image": [
                 {"id": i, "correct": bool(ok), "score": float(s) if np.isfinite(s) else None,  # None: no prediction
                  "top1": t.tolist() if np.isfinite(t).all() else None,
-                 "best_jaccard": float(o.jaccard.max()) if o.jaccard.size else 0.0}
-                for i, ok, s, t, o in zip(self.ids, self.correct(), self.scores, self.top1, self.overlaps)
+                 "best_jaccard": float(o.jaccard.max()) if o.jaccard.size else 0.0,
+                 "cause": None if c is None else c.kind, "why": None if c is None else c.text}
+                for i, ok, s, t, o, c in zip(self.ids, self.correct(), self.scores, self.top1, self.overlaps, causes)
             ],
         }
 
@@ -58,6 +68,7 @@ class Evaluation:
         row = "  ".join(f"{100 * v:6.2f}" for v in tables["jaccard"].values())
         col = "  ".join(f"{100 * v:6.2f}" for v in tables["angle"].values())
         failures = self.failures()
+        counts = ", ".join(f"{kind} {n}" for kind, n in cause_counts(self.causes()).items())
         return "\n".join([
             f"images: {len(self.ids)}   top-1 accuracy (Jaccard > 25 %, angle < 30 deg): {100 * self.accuracy:.2f} %",
             "Table I  (angle < 30 deg)   Jaccard >  20 %    25 %    30 %    35 %",
@@ -65,22 +76,26 @@ class Evaluation:
             "Table II (Jaccard > 25 %)   angle   <  30      25      20      15      10 deg",
             f"                                   {col}",
             f"failures ({len(failures)}): {' '.join(failures) if failures else '-'}",
+            f"causes: {counts}",
         ])
 
 
 def evaluate_items(detector: Detector, items: list[Item], full_image: bool = False) -> Evaluation:
     """Top-1 of every item (scale-1 images, e.g. Cornell's) against its GTs."""
-    top1, scores = [], []
+    top1, scores, inside = [], [], []
     for item in items:
         prediction = detector.predict(item.image, full_image=full_image)
         best = prediction.order()[0]
         top1.append(prediction.grasps[best])
         scores.append(prediction.scores[best])
+        inside.append(prediction.inside[best])
     return Evaluation(
         ids=[item.id for item in items],
         top1=np.array(top1).reshape(-1, 5),
         scores=np.array(scores),
         overlaps=top1_overlaps(top1, [item.grasps for item in items]),
+        inside=np.array(inside, bool),
+        gts=[item.grasps for item in items],
     )
 
 
@@ -99,4 +114,6 @@ def evaluate_predictions(items: list[Item], predictions: dict[str, Predictions],
         top1=np.array([np.full(5, np.nan) if t is None else t for t in top1]).reshape(-1, 5),
         scores=np.array(scores, float),
         overlaps=top1_overlaps(top1, [item.grasps for item in items]),
+        inside=np.array([t is not None for t in top1], bool),  # another detector's: all inside
+        gts=[item.grasps for item in items],
     )

@@ -72,6 +72,24 @@ def test_predict_json_schema_and_corner_order(checkpoint, tmp_path, capsys):
     assert 160 <= g["x"] <= 480 and 80 <= g["y"] <= 400
 
 
+def test_predict_tta_ranks_the_plain_candidates_by_the_views_vote(checkpoint, tmp_path):
+    from grasp_viz.cornell import open_cornell
+    from grasp_viz.detector import Detector
+
+    image = DEMO_ROOT / "pcd0000r.png"
+    for flag, tta in (([], False), (["--tta"], True)):
+        out_file = tmp_path / f"{tta}.json"
+        assert main(["predict", str(image), "--checkpoint", str(checkpoint), "--top", "0", "--output", str(out_file),
+                     *flag]) == 0
+        grasps = json.loads(out_file.read_text())["images"][0]["grasps"]
+        expected = Detector.load(checkpoint, tta=tta).predict(open_cornell(DEMO_ROOT).load_image("pcd0000"))
+        inside = expected.order()[expected.inside[expected.order()]]
+        np.testing.assert_allclose([g["score"] for g in grasps], expected.scores[inside], atol=1e-9)
+        np.testing.assert_allclose([g["x"] for g in grasps], expected.grasps[inside, 0], atol=1e-9)
+    plain, voted = (json.loads((tmp_path / f"{t}.json").read_text())["images"][0]["grasps"] for t in (False, True))
+    assert sorted(g["x"] for g in plain) == sorted(g["x"] for g in voted)  # the same candidates
+    assert [g["score"] for g in plain] != [g["score"] for g in voted]  # scored otherwise
+
 def test_eval_prints_the_tables_and_json(checkpoint, capsys):
     assert main(["eval", "--checkpoint", str(checkpoint), "--fold", "0", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -238,3 +256,74 @@ def test_an_unwritable_output_is_one_error_line_naming_it(checkpoint, tmp_path, 
     assert main(["predict", str(DEMO_ROOT / "pcd0000r.png"), "--checkpoint", str(checkpoint),
                  "--output", str(tmp_path)]) == 2  # a folder
     assert capsys.readouterr().err == f"grasp-viz predict: error: {tmp_path}: Is a directory\n"
+
+
+def predictions_file(path, wrong: set[str]) -> None:
+    """Each demo image's first GT as its one prediction (right), or for the ids in ``wrong`` a
+    grasp at (600, 440): >= 126 px from every demo GT (they lie in the centre crop), off-object."""
+    from grasp_viz.cornell import open_cornell
+
+    images = []
+    for sample in open_cornell(DEMO_ROOT):
+        g = [600.0, 440, 30, 15, 0] if sample.id in wrong else sample.pos[0].tolist()
+        images.append({"image": sample.image_path.name,
+                       "grasps": [dict(zip(("x", "y", "w", "h", "theta", "score"), [*g, 0.9]))]})
+    path.write_text(json.dumps({"images": images}))
+
+
+def test_eval_prints_the_failure_causes(tmp_path, capsys):
+    wrong = {f"pcd{i:04d}" for i in range(15, 30)}
+    predictions_file(tmp_path / "half.json", wrong)
+    assert main(["eval", "--predictions", str(tmp_path / "half.json")]) == 0
+    assert ("causes: angle 0, size/offset 0, off-object 15, likely missing label 0, no prediction inside the input 0"
+            in capsys.readouterr().out)
+    assert main(["eval", "--predictions", str(tmp_path / "half.json"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["causes"]["off-object"] == 15 and result["per_image"][0]["cause"] is None
+    assert {r["id"] for r in result["per_image"] if r["cause"] == "off-object"} == wrong
+
+
+def test_eval_compare_with_a_known_difference(tmp_path, capsys):
+    # A gets pcd0015-pcd0029 wrong, B none: B fixes those 15 and breaks nothing;
+    # sign test 2 / 2^15.
+    predictions_file(tmp_path / "half.json", {f"pcd{i:04d}" for i in range(15, 30)})
+    predictions_file(tmp_path / "all.json", set())
+    assert main(["eval", "--predictions", str(tmp_path / "half.json"), "--compare", str(tmp_path / "all.json"),
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["images"] == 30 and result["fixed_by_b"] == [f"pcd{i:04d}" for i in range(15, 30)]
+    assert result["broken_by_b"] == [] and result["both_wrong"] == []
+    top = result["accuracy"]
+    assert (top["a"], top["b"], top["difference"], top["p_value"]) == (0.5, 1.0, 0.5, 2 / 2 ** 15)
+    assert result["table_ii_angle_at_25pct"]["10"]["fixed"] == 15
+    assert main(["eval", "--predictions", str(tmp_path / "all.json"), "--compare", str(tmp_path / "half.json")]) == 0
+    out = capsys.readouterr().out
+    assert "B - A -50.00 points   (fixed 0, broken 15, sign test p = 6.1e-05)" in out
+    assert "broken by B (15): pcd0015 pcd0016" in out
+
+
+def test_eval_compare_two_checkpoints(checkpoint, tmp_path, capsys):
+    # The same weights under another name: no difference at all. Against perfect predictions:
+    # B fixes exactly A's failures.
+    shutil.copy(checkpoint, tmp_path / "copy.pt")
+    assert main(["eval", "--checkpoint", str(checkpoint), "--fold", "0", "--json"]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert main(["eval", "--checkpoint", str(checkpoint), "--fold", "0", "--compare", str(tmp_path / "copy.pt"),
+                 "--json"]) == 0
+    same = json.loads(capsys.readouterr().out)
+    assert same["accuracy"]["a"] == same["accuracy"]["b"] == alone["accuracy"]
+    assert (same["fixed_by_b"], same["broken_by_b"], same["accuracy"]["p_value"]) == ([], [], 1.0)
+    assert same["both_wrong"] == alone["failures"]
+    predictions_file(tmp_path / "all.json", set())
+    assert main(["eval", "--checkpoint", str(checkpoint), "--fold", "0", "--compare", str(tmp_path / "all.json"),
+                 "--json"]) == 0
+    perfect = json.loads(capsys.readouterr().out)
+    assert perfect["fixed_by_b"] == alone["failures"] and perfect["broken_by_b"] == [] and perfect["accuracy"]["b"] == 1.0
+
+
+def test_bench_scale_opens_scores_and_reopens_from_the_cache(checkpoint, capsys):
+    assert main(["bench", "--scale", "40", "--score-limit", "3", "--checkpoint", str(checkpoint)]) == 0
+    out = capsys.readouterr().out
+    assert "7. scale, 40 images" in out and "scoring" in out and "over 3" in out
+    assert "network runs 0; the 40 images at those rates" in out  # the reopen read every result back
+    assert "resident memory:" in out

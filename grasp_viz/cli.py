@@ -162,7 +162,12 @@ def cmd_serve(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     from grasp_viz.bench import main as bench
 
-    bench(args.dataset, args.checkpoint, args.repeats, args.threads, args.retrain, args.scale, args.score_limit)
+    if args.browser:
+        from grasp_viz.browser_bench import main as browser_bench
+
+        browser_bench(args.dataset, args.checkpoint, args.repeats)
+    else:
+        bench(args.dataset, args.checkpoint, args.repeats, args.threads, args.retrain, args.scale, args.score_limit)
 
 
 def device_option(p) -> None:
@@ -298,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=20, help="timed runs per measurement")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--retrain", action="store_true", help="also time a fine-tuning epoch and the default retrain")
+    p.add_argument("--browser", action="store_true",
+                   help="instead: the tool in headless Chromium, gesture -> changed pixels (slider, next image)")
     p.add_argument("--scale", type=int, nargs="+", metavar="N",
                    help="instead: the tool on generated sets of N images (open, first image, scoring, memory, reopen)")
     p.add_argument("--score-limit", type=int, default=200, metavar="M",

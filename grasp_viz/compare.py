@@ -152,3 +152,28 @@ class Comparison:
             listed("broken by B", self.broken()),
             listed("both wrong", self.both_wrong()),
         ])
+
+
+def markdown(comparison: Comparison, name_a: str, name_b: str, jaccard_threshold=JACCARD_THRESHOLD,
+             angle_threshold=ANGLE_THRESHOLD) -> str:
+    """The comparison as the tool's panel shows it: the top-1 at the given thresholds, then
+    Tables I and II with both models, B - A and the sign test of each cell."""
+    if not comparison.ids:
+        return f"**A** {name_a} · **B** {name_b}: no labelled image scored by both yet."
+    top = comparison.cell(jaccard_threshold, angle_threshold)
+
+    def table(title: str, cells: dict) -> list[str]:
+        return [f"| {title} | A % | B % | B − A | fixed / broken | p |", "|---|---|---|---|---|---|",
+                *(f"| {key} | {100 * c.a:.1f} | {100 * c.b:.1f} | {100 * c.difference:+.1f} | {c.fixed} / {c.broken} "
+                  f"| {c.p_value:.3g} |" for key, c in cells.items())]
+
+    jaccards = {f"Jaccard > {100 * j:.0f} %": comparison.cell(j, angle_threshold) for j in TABLE_I_JACCARDS}
+    angles = {f"angle < {a:.0f}°": comparison.cell(jaccard_threshold, a) for a in TABLE_II_ANGLES}
+    return "\n".join([
+        f"**A** {name_a} · **B** {name_b}, paired on {len(comparison.ids)} images",
+        f"- top-1 at Jaccard > {jaccard_threshold:.2f}, angle < {angle_threshold:.0f}°: A **{100 * top.a:.1f} %**, "
+        f"B **{100 * top.b:.1f} %** ({100 * top.difference:+.1f} points; fixed by B {top.fixed}, broken {top.broken}; "
+        f"sign test p = {top.p_value:.3g})",
+        "", *table(f"Table I (angle < {angle_threshold:.0f}°)", jaccards),
+        "", *table(f"Table II (Jaccard > {jaccard_threshold:.2f})", angles),
+    ])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -18,25 +19,58 @@ from grasp_viz.geometry import angle_difference
 from grasp_viz.loss import NEG_POS_RATIO, hard_negatives
 from grasp_viz.matching import UNMATCHED, assign, match, match_iou
 
+class Page(NamedTuple):
+    """One walkthrough page: its title, its text and the teaching overlays it talks about."""
+
+    title: str
+    text: str
+    layers: tuple[str, ...]  # of "cell", "anchors", "matched", "gt", "mined", "decoded", "iou"
+
+
 WALKTHROUGH = [
-    ("1. Oriented anchors", "Every cell of the backbone's 10 x 10 map (stride 32 px at 320 px input) carries k "
-     "anchors, squares of one size (54 px in the paper) turned to k angles 180/k apart (Sec. IV-B). Turn on "
-     "'anchors of the chosen cell' and click a cell."),
-    ("2. The GT's cell", "A ground-truth grasp is matched only in the cell that holds its centre: "
-     "column = ceil(x / 32), row = ceil(y / 32), counted from 1 (Sec. IV-C). Pick a GT below."),
-    ("3. The matched anchor", "Of that cell's k anchors, the positive is the one whose angle is within 90/k of "
-     "the GT's (mod 180). Every other anchor of the image is a negative. No IoU is computed."),
-    ("4. Offsets, eq. (2)", "The network regresses the GT relative to its anchor, eq. (2): tx = (x - xa) / wa, "
-     "ty = (y - ya) / ha, tw = log(w / wa), th = log(h / ha), t_theta = (theta - theta_a) / (180 / k)."),
-    ("5. Imbalance and hard negatives", "With k anchors per cell, one GT gives one positive among 100 k anchors. "
-     "Eqs. (3)-(5) keep the 3N negatives the classifier scores most graspable (hard negative mining), "
-     "so N positives meet 3N negatives, not 100 k - N. Move the k slider to see the ratio grow."),
-    ("6. Decoding", "At test time each anchor's offsets go through the inverse of eq. (2): x = xa + tx wa, y = ya + ty ha, "
-     "w = wa exp(tw), h = ha exp(th), theta = theta_a + t_theta 180 / k; the best-scoring rectangle is the top-1."),
-    ("7. Why the angle matters", "IoU matching (refs [4]/[19]) makes a horizontal anchor positive when its "
-     "Jaccard with a GT is at least 0.5. A thin grasp turned 45 deg overlaps no square anchor by half, so it "
-     "gets no positive at all; the paper's rule gives every GT exactly one."),
+    Page("1. Oriented anchors", "Every cell of the backbone's 10 x 10 map (stride 32 px at 320 px input) carries k "
+         "anchors, squares of one size (54 px in the paper) turned to k angles 180/k apart (Sec. IV-B). Drawn: the "
+         "chosen GT's cell and its k anchors; move the k slider to turn more of them.", ("cell", "anchors")),
+    Page("2. The GT's cell", "A ground-truth grasp is matched only in the cell that holds its centre: "
+         "column = ceil(x / 32), row = ceil(y / 32), counted from 1 (Sec. IV-C). Pick a GT below.", ("gt", "cell")),
+    Page("3. The matched anchor", "Of that cell's k anchors, the positive is the one whose angle is within 90/k of "
+         "the GT's (mod 180). Every other anchor of the image is a negative. No IoU is computed.",
+         ("gt", "anchors", "matched")),
+    Page("4. Offsets, eq. (2)", "The network regresses the GT relative to its anchor, eq. (2): tx = (x - xa) / wa, "
+         "ty = (y - ya) / ha, tw = log(w / wa), th = log(h / ha), t_theta = (theta - theta_a) / (180 / k).",
+         ("gt", "matched")),
+    Page("5. Imbalance and hard negatives", "With k anchors per cell, one GT gives one positive among 100 k anchors. "
+         "Eqs. (3)-(5) keep the 3N negatives the classifier scores most graspable (hard negative mining), "
+         "so N positives meet 3N negatives, not 100 k - N. Move the k slider to see the ratio grow.",
+         ("gt", "matched", "mined")),
+    Page("6. Decoding", "At test time each anchor's offsets go through the inverse of eq. (2): x = xa + tx wa, "
+         "y = ya + ty ha, w = wa exp(tw), h = ha exp(th), theta = theta_a + t_theta 180 / k; the best-scoring "
+         "rectangle is the top-1. Drawn: the GT and what the current model decodes at its anchor.", ("gt", "decoded")),
+    Page("7. Why the angle matters", "IoU matching (refs [4]/[19]) makes a horizontal anchor positive when its "
+         "Jaccard with a GT is at least 0.5. A thin grasp turned 45 deg overlaps no square anchor by half, so it "
+         "gets no positive at all; the paper's rule gives one to every GT whose centre is inside the network "
+         "input (unless a nearer GT takes the same anchor). The numbers for this image are below.", ("gt", "iou")),
 ]
+
+
+def iou_text(paper: np.ndarray, iou: np.ndarray, outside: np.ndarray, size: float) -> str:
+    """Page 7's numbers: which GTs each rule gives a positive, and why the paper's rule gives
+    none to the others -- a centre outside the network input, or an anchor a nearer GT took.
+
+    Args:
+        paper, iou: ``(G,)`` bool, from ``iou_vs_paper``.
+        outside: ``(G,)`` bool, the GT's centre lies outside the network input (no cell).
+    """
+    def named(mask):
+        return "GT " + ", ".join(str(i) for i in np.nonzero(mask)[0]) if mask.any() else "none"
+
+    text = (f"**IoU ≥ 0.5 with horizontal {size:.0f} px anchors** gives a positive to {int(iou.sum())} of "
+            f"{len(paper)} GTs ({named(iou)}); the paper's rule to {int(paper.sum())} ({named(paper)}).")
+    if (outside & ~paper).any():
+        text += f" {named(outside & ~paper)}: centre outside the network input, so the paper's rule has no cell for it."
+    if (~outside & ~paper).any():
+        text += f" {named(~outside & ~paper)}: its anchor went to a nearer GT."
+    return text
 
 
 @dataclass(frozen=True)

@@ -16,22 +16,42 @@ from grasp_viz.matching import UNMATCHED
 from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, is_correct
 from grasp_viz.session import Entry, Scored
 
-# Layer name -> (label, RGB colour); the order is the legend's.
+# The Okabe & Ito (2008) colour-blind-safe palette (plus black and greys): distinct for the
+# common colour-vision deficiencies, and each visible on Cornell's white table or on an object.
+BLACK, GREY, LIGHT_GREY, WHITE = (0, 0, 0), (128, 128, 128), (200, 200, 200), (255, 255, 255)
+ORANGE, SKY_BLUE, BLUISH_GREEN, YELLOW = (230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66)
+BLUE, VERMILLION, REDDISH_PURPLE = (0, 114, 178), (213, 94, 0), (204, 121, 167)
+
+# Layer name -> its checkbox label; the drawn styles of each are in STYLES.
 LAYERS = {
-    "gt_pos": ("GT positives (cpos)", (40, 200, 60)),
-    "gt_neg": ("GT negatives (cneg)", (230, 40, 40)),
-    "crop": ("network input crop", (250, 250, 250)),
-    "grid": ("feature grid", (150, 150, 150)),
-    "anchors": ("all oriented anchors", (90, 120, 255)),
-    "cell_anchors": ("anchors of the chosen cell", (40, 80, 255)),
-    "matched": ("matched anchors -> their GT", (0, 200, 220)),
-    "predictions": ("predictions: correct / wrong", (250, 210, 0)),
+    "gt_pos": "GT positives (cpos) and corrections",
+    "gt_neg": "GT negatives (cneg)",
+    "crop": "network input crop",
+    "grid": "feature grid",
+    "anchors": "all anchors",
+    "cell_anchors": "chosen cell's anchors",
+    "matched": "matched anchors → their GT",
+    "predictions": "predictions",
 }
-WRONG = (255, 120, 0)  # predictions the metric scores wrong
-TOP1 = (255, 0, 255)  # the top-1 prediction, drawn thicker
-SELECTED = (255, 255, 255)
+# Drawn style -> (legend text, RGB colour, line width in screen px); the order is the legend's.
+STYLES = {
+    "gt_pos": ("GT positive (cpos)", BLUISH_GREEN, 2.5),
+    "corrected": ("added or accepted label", REDDISH_PURPLE, 3.0),
+    "gt_neg": ("GT negative (cneg)", VERMILLION, 2.0),
+    "pred_ok": ("prediction, correct (or no labels)", SKY_BLUE, 2.0),
+    "pred_wrong": ("prediction, wrong", ORANGE, 2.0),
+    "top1_ok": ("top-1, correct", SKY_BLUE, 5.0),
+    "top1_wrong": ("top-1, wrong", ORANGE, 5.0),
+    "crop": ("network input crop", BLACK, 2.0),
+    "grid": ("feature grid", GREY, 1.0),
+    "anchors": ("all anchors", LIGHT_GREY, 1.0),
+    "cell_anchors": ("chosen cell's anchors", BLUE, 2.5),
+    "matched": ("matched anchor → its GT", YELLOW, 3.0),
+    "selected": ("selected", WHITE, 4.0),  # over a black halo: visible on white too
+}
 DEFAULT_LAYERS = {"gt_pos", "gt_neg", "crop", "predictions"}
 FILTERS = ("all", "failures", "successes")
+SCORE_BINS = np.linspace(0, 1, 11)  # the score histogram's bin edges
 
 
 @dataclass
@@ -46,8 +66,11 @@ class View:
     jaccard_threshold: float = JACCARD_THRESHOLD
     angle_threshold: float = ANGLE_THRESHOLD
     cell: int | None = None  # flat cell index of the "chosen cell" layer
-    selected: tuple[str, int] | None = None  # ("pred", anchor) | ("gt_pos", i) | ("gt_neg", i)
-    teach: bool = False  # teaching overlays on
+    selected: tuple[str, int] | None = None  # ("pred", anchor) | ("gt_pos", uid) | ("gt_neg", row)
+    last_click: tuple[float, float] | None = None  # pixel of the last click: a repeat there cycles
+    tab: str = "Browse"  # the side panel's tab on screen
+    teach: bool = True  # teaching overlays on (drawn in the Teach tab only)
+    teach_all: bool = False  # every teaching overlay, not only those of the walkthrough page
     teach_gt: int = 0  # the GT the teaching panel explains
     teach_k: int = 6  # anchor angles for the live re-matching
     teach_size: float = 54.0  # anchor size for the live re-matching
@@ -94,39 +117,110 @@ def cell_of_point(point, grid: tuple[int, int], matrix: np.ndarray, stride: int)
     return row * grid[1] + col
 
 
-def hit_test(point, layers: dict[str, tuple[np.ndarray, np.ndarray]]) -> tuple[str, int] | None:
-    """The drawn rectangle under ``point``: the smallest one that contains it.
+SAME_SPOT = 3.0  # px: a click this close to the last one is a repeat, which cycles
+
+
+def hits(point, layers: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[tuple[str, object]]:
+    """Every drawn rectangle under ``point``, in the order a repeated click cycles through them:
+    predictions and labels before GT negatives, then the smallest first.
 
     Args:
         layers: kind -> ``(grasps (N, 5), ids (N,))`` as drawn; ``ids`` are what the
             selection stores (anchor index for predictions, uid for labels, row for GT
             negatives).
     """
-    best, best_area = None, np.inf
+    found = []
     for kind, (grasps, ids) in layers.items():
         inside = contains(grasps, point)
-        for g, i in zip(grasps[inside], ids[inside]):
-            if g[2] * g[3] < best_area:
-                best, best_area = (kind, i.item() if isinstance(i, np.generic) else i), g[2] * g[3]
-    return best
+        found += [(kind == "gt_neg", g[2] * g[3], kind, i.item() if isinstance(i, np.generic) else i)
+                  for g, i in zip(grasps[inside], ids[inside])]
+    found.sort(key=lambda f: f[:2])
+    return [(kind, i) for *_, kind, i in found]
+
+
+def next_hit(under: list, selected, repeat: bool):
+    """What a click selects among the rectangles ``under`` it: on a repeated click the one
+    after the current selection (wrapping round), else the first."""
+    if not under:
+        return None
+    if repeat and selected in under:
+        return under[(under.index(selected) + 1) % len(under)]
+    return under[0]
+
+
+def parse_id(text: str, ids) -> str | None:
+    """The image id a user typed: an id as it is, or a Cornell number in any spelling --
+    "150", "0150", "pcd0150" -> "pcd0150". ``None`` when no image has it."""
+    text = text.strip()
+    if text in ids:
+        return text
+    digits = text[3:] if text.lower().startswith("pcd") else text
+    if digits.isdigit() and f"pcd{int(digits):04d}" in ids:
+        return f"pcd{int(digits):04d}"
+    return None
+
+
+def legend_html(styles: dict) -> str:
+    """One compact legend: a swatch (as thick as the line) and the name of each style."""
+    rows = "".join(
+        f'<span style="display:inline-flex;align-items:center;margin:0 10px 2px 0;white-space:nowrap">'
+        f'<span style="display:inline-block;width:16px;height:{max(2, round(width))}px;margin-right:4px;'
+        f'background:rgb{colour};outline:1px solid #444"></span>{text}</span>'
+        for text, colour, width in styles.values())
+    return f'<div style="font-size:12px;line-height:1.4">{rows}</div>'
+
+
+def retrain_progress(step: int, total: int, elapsed: float) -> str:
+    """"step 40 / 150 · 0:32 elapsed · about 1:28 left", the time left from the mean step so far."""
+    def clock(seconds: float) -> str:
+        minutes, seconds = divmod(int(round(seconds)), 60)
+        return f"{minutes}:{seconds:02d}"
+    left = f"about {clock(elapsed / step * (total - step))} left" if step else "time left: after the first step"
+    return f"step {step} / {total} · {clock(elapsed)} elapsed · {left}"
+
+
+def bar_outline(edges: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A histogram as the outline of its bars, ``(4B,)`` x and y, for a line plot filled to 0
+    (viser's uPlot takes no JavaScript, so no bar path builder)."""
+    width = np.diff(edges)
+    x = np.stack([edges[:-1] + 0.1 * width, edges[:-1] + 0.1 * width, edges[1:] - 0.1 * width,
+                  edges[1:] - 0.1 * width], 1).reshape(-1)
+    y = np.stack([np.zeros_like(counts), counts, counts, np.zeros_like(counts)], 1).reshape(-1).astype(float)
+    return x, y
 
 
 def fmt_grasp(g) -> str:
     return f"({g[0]:.1f}, {g[1]:.1f}, {g[2]:.1f}, {g[3]:.1f}, {g[4]:.1f}°)"
 
 
-def details(s: Scored, entry: Entry, selected: tuple[str, int] | None) -> str:
-    """Markdown for the selected rectangle."""
+def provenance(label) -> str:
+    """Where a label comes from, as Details says it."""
+    if label.source == "original":
+        return f"original (cpos row {label.uid[1:]})"
+    when = f", {label.time}" if label.time else ""
+    if label.source == "accepted":
+        score = f", score {label.score:.3f}" if label.score is not None else ""
+        return f"accepted prediction of {label.model or 'a model'}{score}{when}"
+    edited = label.entry.get("edited_from") if label.entry else None
+    return ("added by hand" if edited is None else f"edited copy of cpos row {edited}") + when
+
+
+def details(s: Scored | None, entry: Entry | None, selected: tuple[str, int] | None, label=None,
+            under: tuple[int, int] | None = None) -> str:
+    """Markdown for the selected rectangle (``("gt_pos", row)`` for a label, with its
+    ``label`` for the provenance); ``under``: (its place, how many) among the rectangles
+    under the click, which a repeated click cycles through."""
     if selected is None:
-        return "Click a rectangle to see its details."
+        return "Click a rectangle to see its details; click again on the same spot for the next one under it."
     kind, i = selected
     p = s.prediction
+    cycle = f" — {under[0]} of {under[1]} under the click (click again for the next)" if under and under[1] > 1 else ""
     if kind == "pred":
         if p.anchors is None:  # another detector's: no anchor behind it
-            lines = [f"**Prediction** {i} (from the predictions file)", f"- score {p.scores[i]:.3f}",
+            lines = [f"**Selected: prediction** {i} (from the predictions file){cycle}", f"- score {p.scores[i]:.3f}",
                      f"- grasp (x, y, w, h, θ) {fmt_grasp(p.grasps[i])}"]
         else:
-            lines = [f"**Prediction** (anchor {i})", f"- score {p.scores[i]:.3f}",
+            lines = [f"**Selected: prediction** (anchor {i}){cycle}", f"- score {p.scores[i]:.3f}",
                      f"- grasp (x, y, w, h, θ) {fmt_grasp(p.grasps[i])}", f"- anchor {fmt_grasp(p.anchors[i])}",
                      "- offsets (tx, ty, tw, th, tθ) (" + ", ".join(f"{v:.3f}" for v in p.deltas[i]) + ")"]
         if s.jaccard.shape[1]:
@@ -134,8 +228,10 @@ def details(s: Scored, entry: Entry, selected: tuple[str, int] | None) -> str:
             lines += [f"- best Jaccard {s.jaccard[i, j]:.3f} (GT {j}), smallest angle difference {s.angle[i].min():.1f}°"]
         return "\n".join(lines)
     grasps = entry.pos if kind == "gt_pos" else entry.neg
-    lines = [f"**GT {'positive' if kind == 'gt_pos' else 'negative'} {i}**", f"- grasp {fmt_grasp(grasps[i])}"]
+    lines = [f"**Selected: GT {'positive' if kind == 'gt_pos' else 'negative'} {i}**{cycle}", f"- grasp {fmt_grasp(grasps[i])}"]
     if kind == "gt_pos":
+        if label is not None:
+            lines.append(f"- {provenance(label)}")
         won = np.nonzero(s.matches == i)[0].tolist()
         landed = int(s.landed[i])
         lines.append(f"- lands on anchor {landed if landed != UNMATCHED else 'none (centre outside the grid)'}")
@@ -183,7 +279,7 @@ def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View,
     thresholds = np.linspace(0.1, 0.6, 11)
     ok = np.array([top1_correct(s, view) for s in top])
     scores = np.array([s.prediction.scores[s.top1] if s.top1 is not None else 0.0 for s in top])
-    bins = np.linspace(0, 1, 11)
+    bins = SCORE_BINS
     plots = {
         "jaccard": (thresholds, np.array([100 * accuracy(j, view.angle_threshold) for j in thresholds])),
         "scores": (bins[:-1] + 0.05, np.histogram(scores[ok], bins)[0].astype(float),

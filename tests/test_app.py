@@ -8,6 +8,7 @@ without it.
 import contextlib
 import io
 import os
+import re
 import shutil
 import threading
 import time
@@ -20,11 +21,12 @@ from PIL import Image
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.app import App
+from grasp_viz.app.teach import TeachPanel
 from grasp_viz.detector import Detector
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries
-from grasp_viz.view import handle_points, hit_test, shown_predictions
+from grasp_viz.view import handle_points, hits, shown_predictions
 
 CHROMIUM = shutil.which("chromium")
 
@@ -83,7 +85,7 @@ def running(session, score=False):
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     app = App(server, session)
     threads = [threading.Thread(target=target, daemon=True)
-               for target in (app.run, app.watch, *([app.score_all] if score else []))]
+               for target in (app.run, app.retrain.watch, *([app.score_all] if score else []))]
     for thread in threads:
         thread.start()
     try:
@@ -151,20 +153,19 @@ def test_browser_renders_steps_filters_and_selects(app, page):
     # a click on a rectangle shows its details
     entry = app.session.entries[app.session.index_of["pcd0001"]]
     target = entry.pos[0, :2]
-    expected = hit_test(target, tab.drawn)
-    assert expected is not None
+    expected = hits(target, tab.drawn)[0]
     page.mouse.click(*screen_of(page, tab, target))
     wait_for(lambda: tab.view.selected == expected, what="the selection")
-    word = "GT positive" if expected[0] == "gt_pos" else "Prediction"
+    word = "Selected: GT positive" if expected[0] == "gt_pos" else "Selected: prediction"
     wait_for(lambda: word in page.inner_text("body"), what="the details")
 
 
 def test_handlers_drive_the_view(app, page):
     tab = tab_of(app)
     cid = tab.client.client_id
-    app.jump(cid, "pcd0005")
+    app.browse.jump(cid, "pcd0005")
     wait_for(lambda: tab.shown and tab.shown[0] == "pcd0005", what="jump")
-    app.step(cid, -1)
+    app.browse.step(cid, -1)
     wait_for(lambda: tab.shown and tab.shown[0] == "pcd0004", what="step back")
     tab.view.score_threshold, tab.view.top_k = 0.0, 25
     app.mark(cid)
@@ -173,9 +174,9 @@ def test_handlers_drive_the_view(app, page):
              what="25 predictions drawn")
     assert len(tab.drawn["pred"][1]) == 25
     top = s.prediction.grasps[s.order[0]]
-    app.click(cid, top[:2])
+    app.selection.click(cid, top[:2])
     wait_for(lambda: tab.view.selected is not None, what="a selection")
-    assert tab.view.selected == hit_test(top[:2], tab.drawn)
+    assert tab.view.selected == hits(top[:2], tab.drawn)[0]
     # the inference of an image is cached per model version: no second run
     assert app.session.scored("pcd0004") is s
 
@@ -214,7 +215,7 @@ def test_teaching_mode_walkthrough_and_numbers(app, page):
 
     tab = tab_of(app)
     cid = tab.client.client_id
-    app.jump(cid, "pcd0002")
+    app.browse.jump(cid, "pcd0002")
     wait_for(lambda: tab.shown and tab.shown[0] == "pcd0002", what="jump")
     page.get_by_text("Teach", exact=True).first.click()
     wait_for(lambda: WALKTHROUGH[0][0] in page.inner_text("body"), what="the walkthrough")
@@ -238,7 +239,7 @@ def test_teaching_mode_walkthrough_and_numbers(app, page):
     tab.view.layers = {"gt_pos"}
     app.mark(cid)
     wait_for(lambda: "gt_pos" in tab.drawn and "pred" not in tab.drawn, what="GTs only")
-    app.click(cid, entry.pos[2, :2])
+    app.selection.click(cid, entry.pos[2, :2])
     wait_for(lambda: tab.view.selected is not None, what="a GT selected")
     assert tab.view.selected[0] == "gt_pos" and tab.view.selected[1] == f"o{tab.view.teach_gt}"
 
@@ -275,7 +276,7 @@ def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser)
         page.keyboard.press("Control+z")
         wait_for(lambda: len(store.labels("pcd0000")) == n, what="undo")
         wait_for(lambda: tab.revision == 2, what="the redraw")
-        app.redo(cid)
+        app.edit.redo(cid)
         wait_for(lambda: len(store.labels("pcd0000")) == n + 1, what="redo")
 
         # accept a prediction: it becomes a label with its model and score
@@ -292,7 +293,7 @@ def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser)
         wait_for(lambda: tab.revision == 4, what="the redraw")
         original = dataset["pcd0000"].pos_path.read_bytes()
         tab.view.selected = ("gt_pos", "o0")
-        app.delete(cid)
+        app.edit.delete(cid)
         wait_for(lambda: len(store.labels("pcd0000")) == n + 1, what="delete")
         assert dataset["pcd0000"].pos_path.read_bytes() == original
 
@@ -301,7 +302,7 @@ def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser)
         accepted = store.labels("pcd0000")[-1]
         tab.view.selected = ("gt_pos", accepted.uid)
         store.replace("pcd0000", accepted, [320, 240, 30, 15, 0])  # e.g. a second tab, before this one redraws
-        app.delete(cid)
+        app.edit.delete(cid)
         assert len(store.labels("pcd0000")) == n + 1 and store.labels("pcd0000")[-1].uid == accepted.uid
         np.testing.assert_allclose(store.labels("pcd0000")[-1].grasp, [320, 240, 30, 15, 0])
 
@@ -310,7 +311,7 @@ def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser)
         tab.view.selected = ("gt_pos", "o1")
         label = store.labels("pcd0000")[0]
         target = handle_points(label.grasp)["p1"] + [5.0, -3.0]
-        app.move_handle(cid, "p1", target)
+        app.edit.move_handle(cid, "p1", target)
         wait_for(lambda: store.read("pcd0000")["revision"] == 7, what="the handle edit")
         edited = store.labels("pcd0000")[-1]
         np.testing.assert_allclose(handle_points(edited.grasp)["p0"], handle_points(label.grasp)["p0"], atol=1e-6)
@@ -318,24 +319,24 @@ def test_labelling_draw_undo_redo_accept_delete_and_conflicts(tmp_path, browser)
 
         # the review queue: reject one (remembered, not shown again), confirm the next
         wait_for(lambda: tab.revision == 7, what="the redraw")
-        app.review_next(cid)
+        app.review.next(cid)
         first = tab.reviewing
         assert first is not None
-        app.review_reject(cid)
+        app.review.reject(cid)
         wait_for(lambda: len(store.rejected(first[0])) == 1, what="reject")
         wait_for(lambda: tab.reviewing is not None and tab.reviewing != first, what="the next candidate")
         second = tab.reviewing
         before = len(store.labels(second[0]))
-        app.review_confirm(cid)
+        app.review.confirm(cid)
         wait_for(lambda: len(store.labels(second[0])) == before + 1, what="confirm")
         assert store.labels(second[0])[-1].source == "accepted"
 
         # accept all confident unlabelled predictions of an image in one change (one undo step)
-        app.jump(cid, "pcd0010")
+        app.browse.jump(cid, "pcd0010")
         wait_for(lambda: tab.shown and tab.shown[0] == "pcd0010", what="jump")
         tab.view.score_threshold = 0.0
         revision = store.read("pcd0010")["revision"]
-        app.accept_all(cid)
+        app.edit.accept_all(cid)
         wait_for(lambda: store.read("pcd0010")["revision"] == revision + 1, what="accept all")
         assert len(store.labels("pcd0010")) > len(dataset["pcd0010"].pos)
 
@@ -349,14 +350,17 @@ def test_retrain_from_the_browser_moves_the_progress_bar_and_changes_the_model(t
     store.add("pcd0000", GRASP_FOR_RETRAIN)
     with running(Session(open_entries(DEMO_ROOT), untrained_detector(), labels=store)) as app, \
             browser_page(browser, app) as page:
-        app.retrainer.iterations = 6  # a short retrain
+        app.retrain.retrainer.iterations = 6  # a short retrain
         tab = tab_of(app)
+        page.get_by_text("Retrain the model", exact=True).click()  # the folder starts collapsed
         page.get_by_role("button", name="Retrain", exact=True).click()
-        wait_for(lambda: app.retrainer.status.state == "running", what="the retrain to start")
+        wait_for(lambda: app.retrain.retrainer.status.state == "running", what="the retrain to start")
         wait_for(lambda: 0 < tab.handles["progress"].value, timeout=120, what="the progress bar to move")
+        wait_for(lambda: re.fullmatch(r"step [1-6] / 6 · \d+:\d\d elapsed · about \d+:\d\d left",
+                                      tab.handles["steps"].content), what="step / total, elapsed and time left")
         # the watch thread sets the model, then each tab's menu, report and comparison: wait for the last
         def adopted():
-            c = app.comparison
+            c = app.retrain.comparison
             return c is not None and tab.handles["fixed"].options == (
                 "-", *(f"fixed {i}" for i in c.fixed()), *(f"broken {i}" for i in c.broken()))
         wait_for(adopted, timeout=120, what="the new model and its before / after")
@@ -364,14 +368,14 @@ def test_retrain_from_the_browser_moves_the_progress_bar_and_changes_the_model(t
         assert (tmp_path / "labels" / "models" / "v1" / "last.pt").exists()
         wait_for(lambda: "Retrained → v1" in page.inner_text("body"), what="the result in the page")
         assert "held-out images (object-wise" in tab.handles["compare"].content
-        c = app.comparison
+        c = app.retrain.comparison
         assert len(c.ids) == 6 and set(c.ids).isdisjoint(app.session.detector.meta["ids"]["train"])
         assert tab.handles["fixed"].options == ("-", *(f"fixed {i}" for i in c.fixed()), *(f"broken {i}" for i in c.broken()))
         tab.view.filter = "successes"
-        app.show(tab.client.client_id, c.ids[-1])  # what picking it in that menu does
+        app.browse.show(tab.client.client_id, c.ids[-1])  # what picking it in that menu does
         wait_for(lambda: tab.shown and tab.shown[0] == c.ids[-1], what="the held-out image")
         wait_for(lambda: tab.shown and tab.shown[1] == "v1 (retrained)", what="predictions refreshed")
-        app.switch_model("shipped")  # and back to the earlier model
+        app.retrain.switch_model("shipped")  # and back to the earlier model
         assert app.session.detector.meta["path"].endswith("initial.pt")
 
 
@@ -385,14 +389,14 @@ def test_a_killed_retrain_is_reported_and_keeps_the_model(tmp_path, browser):
     store = LabelStore(tmp_path / "labels", open_cornell(DEMO_ROOT))
     with running(Session(open_entries(DEMO_ROOT), untrained_detector(), labels=store)) as app, \
             browser_page(browser, app):
-        app.retrainer.iterations = 500
+        app.retrain.retrainer.iterations = 500
         tab = tab_of(app)
-        app.retrain(tab.client.client_id)
-        wait_for(lambda: app.retrainer.status.step > 0, timeout=120, what="training to run")
-        app.retrainer.process.kill()  # as if the OOM killer struck
-        wait_for(lambda: app.retrainer.status.state == "failed", what="the failure")
+        app.retrain.start(tab.client.client_id)
+        wait_for(lambda: app.retrain.retrainer.status.step > 0, timeout=120, what="training to run")
+        app.retrain.retrainer.process.kill()  # as if the OOM killer struck
+        wait_for(lambda: app.retrain.retrainer.status.state == "failed", what="the failure")
         wait_for(lambda: "Retrain failed" in tab.handles["retrain"].content, what="the report")
-        message = app.retrainer.status.message
+        message = app.retrain.retrainer.status.message
         assert app.session.model == "shipped" and "killed by SIGKILL" in message
         assert "it/s" not in message and "train:" not in message  # no progress-bar text
 
@@ -488,21 +492,21 @@ def labelled(tmp_path, request):
 def test_an_error_drawing_one_tab_is_told_to_it_and_the_others_keep_working(labelled, told, monkeypatch):
     app, _ = labelled
     with raw_tabs(app, 2) as (a, b):
-        real = App._teach
+        real = TeachPanel.draw
 
         def broken(self, tab, *args):
             if tab is a:
                 raise RuntimeError("injected")
             return real(self, tab, *args)
-        monkeypatch.setattr(App, "_teach", broken)
-        app.step(a.client.client_id, 1)
-        app.step(b.client.client_id, 2)
+        monkeypatch.setattr(TeachPanel, "draw", broken)
+        app.browse.step(a.client.client_id, 1)
+        app.browse.step(b.client.client_id, 2)
         wait_for(lambda: b.shown and b.shown[0] == "pcd0002", what="tab B drawn after tab A failed")
         wait_for(lambda: any(c == a.client.client_id and t == "Error: drawing" and "injected" in body
                              for c, t, body, _ in told), what="tab A told")
         assert not any(c == b.client.client_id for c, *_ in told)
-        monkeypatch.setattr(App, "_teach", real)  # the cause is gone: tab A draws again
-        app.step(a.client.client_id, 2)
+        monkeypatch.setattr(TeachPanel, "draw", real)  # the cause is gone: tab A draws again
+        app.browse.step(a.client.client_id, 2)
         wait_for(lambda: a.shown and a.shown[0] == "pcd0003", what="tab A drawn again")
 
 
@@ -512,16 +516,16 @@ def test_undo_while_the_drawn_label_is_selected(labelled, told):
     with raw_tabs(app, 1) as (tab,):
         cid = tab.client.client_id
         tab.view.mode = "draw"
-        app.drag(cid, "start", np.array([250.0, 300]), np.array([250.0, 300]))
-        app.drag(cid, "end", np.array([250.0, 300]), np.array([300.0, 260]))
+        app.edit.drag(cid, "start", np.array([250.0, 300]), np.array([250.0, 300]))
+        app.edit.drag(cid, "end", np.array([250.0, 300]), np.array([300.0, 260]))
         wait_for(lambda: len(tab.labels) == n + 1, what="the drawn label redrawn")
         uid = store.labels("pcd0000")[-1].uid
         tab.view.selected = ("gt_pos", uid)
         app.mark(cid)
         wait_for(lambda: tab.drawn.get("gt_pos") is not None and uid in tab.drawn["gt_pos"][1], what="selected")
-        app.undo(cid)
+        app.edit.undo(cid)
         wait_for(lambda: len(tab.labels) == n and tab.view.selected is None, what="undone and deselected")
-        app.step(cid, 1)
+        app.browse.step(cid, 1)
         wait_for(lambda: tab.shown[0] == "pcd0001", what="the tab still renders")
     assert not [t for *_, t, _, error in told if error]
 
@@ -530,28 +534,28 @@ def test_undo_takes_back_only_this_tabs_step(labelled, told):
     app, store = labelled
     n = len(store.labels("pcd0000"))
     with raw_tabs(app, 2) as (a, b):
-        app.edit(a.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
-        app.edit(b.client.client_id, lambda s, id: s.add(id, [200, 300, 30, 15, 0]))
-        app.undo(a.client.client_id)
+        app.edit.apply(a.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        app.edit.apply(b.client.client_id, lambda s, id: s.add(id, [200, 300, 30, 15, 0]))
+        app.edit.undo(a.client.client_id)
         labels = store.labels("pcd0000")
         assert len(labels) == n + 1
         np.testing.assert_allclose(labels[-1].grasp, [200, 300, 30, 15, 0])  # B's edit survives A's undo
         # B moves its label; B's undo of the move works, A's redo of nothing changes nothing
-        app.redo(a.client.client_id)
+        app.edit.redo(a.client.client_id)
         assert len(store.labels("pcd0000")) == n + 2
-        app.undo(b.client.client_id)
+        app.edit.undo(b.client.client_id)
         assert [l.grasp.tolist() for l in store.labels("pcd0000")[n:]] == [[300, 200, 30, 15, 0]]
 
 
 def test_undo_of_a_label_another_tab_changed_is_refused_with_a_notice(labelled, told):
     app, store = labelled
     with raw_tabs(app, 2) as (a, b):
-        app.edit(a.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        app.edit.apply(a.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
         wait_for(lambda: any(l.grasp[0] == 300 for l in b.labels.values()), what="B sees A's label")
         label = next(l for l in b.labels.values() if l.grasp[0] == 300)
         b.view.selected = ("gt_pos", label.uid)
-        app.move_handle(b.client.client_id, "centre", np.array([310.0, 210.0]))
-        app.undo(a.client.client_id)
+        app.edit.move_handle(b.client.client_id, "centre", np.array([310.0, 210.0]))
+        app.edit.undo(a.client.client_id)
         assert any(c == a.client.client_id and t == "Not undone" and label.uid in body for c, t, body, _ in told)
         np.testing.assert_allclose(store.labels("pcd0000")[-1].grasp, [310, 210, 30, 15, 0])
 
@@ -561,20 +565,20 @@ def test_another_tabs_delete_never_moves_this_tabs_selection(labelled, told):
     with raw_tabs(app, 2) as (a, b):
         a.view.selected = ("gt_pos", "o2")
         b.view.selected = ("gt_pos", "o1")
-        app.delete(b.client.client_id)  # B deletes the label before A's
+        app.edit.delete(b.client.client_id)  # B deletes the label before A's
         wait_for(lambda: "o1" not in a.labels, what="A redrawn")
         assert a.view.selected == ("gt_pos", "o2")
-        app.delete(a.client.client_id)  # removes the label A chose, not the one now at its place
+        app.edit.delete(a.client.client_id)  # removes the label A chose, not the one now at its place
         assert {e["index"] for e in store.read("pcd0000")["removed"]} == {1, 2}
         # B deletes A's selected label: A's selection is cleared, and A is told
         a.view.selected = ("gt_pos", "o3")
         app.mark(a.client.client_id)
         wait_for(lambda: "o3" in a.labels, what="A redrawn")
         b.view.selected = ("gt_pos", "o3")
-        app.delete(b.client.client_id)
+        app.edit.delete(b.client.client_id)
         wait_for(lambda: a.view.selected is None, what="A's selection cleared")
         assert any(c == a.client.client_id and t == "Selection cleared" for c, t, *_ in told)
-        app.delete(a.client.client_id)  # nothing selected: nothing removed
+        app.edit.delete(a.client.client_id)  # nothing selected: nothing removed
         assert {e["index"] for e in store.read("pcd0000")["removed"]} == {1, 2, 3}
 
 
@@ -588,22 +592,22 @@ def test_an_unreadable_image_is_marked_skipped_and_told(tmp_path, told):
 
     store = LabelStore(tmp_path / "labels", open_cornell(root))
     with running(Session(open_entries(root), untrained_detector(), labels=store), score=True) as app:
-        wait_for(lambda: (len(app._scored()), len(app.session.failed)) == (29, 1), timeout=120,
+        wait_for(lambda: (len(app.scored()), len(app.session.failed)) == (29, 1), timeout=120,
                  what="every other image scored")
         assert "cannot decode image" in app.session.failed["pcd0004"]
         with raw_tabs(app, 1) as (tab,):
             cid = tab.client.client_id
             wait_for(lambda: "1 unreadable" in tab.handles["dataset"].content, what="the summary's count")
-            app.jump(cid, "pcd0004")
+            app.browse.jump(cid, "pcd0004")
             wait_for(lambda: "cannot be shown" in tab.handles["position"].content, what="the notice")
             assert tab.shown is None and "pcd0004r.png" in tab.handles["position"].content
-            app.step(cid, 1)
+            app.browse.step(cid, 1)
             wait_for(lambda: tab.shown and tab.shown[0] == "pcd0005", what="the next image")
             tab.view.filter = "failures"
             app.mark(cid)
             wait_for(lambda: tab.shown and tab.shown[0] != "pcd0004", what="the failure filter")
             from grasp_viz.view import filtered_ids
-            assert "pcd0004" not in filtered_ids(app.session.entries, app._scored(), tab.view)
+            assert "pcd0004" not in filtered_ids(app.session.entries, app.scored(), tab.view)
 
 
 def test_a_tampered_corrections_file_shows_its_image_read_only(labelled, told):
@@ -617,11 +621,11 @@ def test_a_tampered_corrections_file_shows_its_image_read_only(labelled, told):
         assert "pcd0000.json" in tab.handles["position"].content
         assert len(tab.labels) == len(store.dataset["pcd0000"].pos)  # the originals are shown
         tab.view.selected = ("gt_pos", "o0")
-        app.delete(cid)
+        app.edit.delete(cid)
         assert any(t == "Not saved" and "pcd0000.json" in body for _, t, body, _ in told)
-        app.step(cid, 1)  # the next image is editable
+        app.browse.step(cid, 1)  # the next image is editable
         wait_for(lambda: tab.shown and tab.shown[0] == "pcd0001", what="the next image")
-        app.edit(cid, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        app.edit.apply(cid, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
         assert store.read("pcd0001")["revision"] == 1
 
 
@@ -633,7 +637,7 @@ def test_failed_saves_and_exports_say_why_and_lose_nothing(labelled, told, monke
     app, store = labelled
     with raw_tabs(app, 1) as (tab,):
         cid = tab.client.client_id
-        app.edit(cid, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        app.edit.apply(cid, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
         saved = store.read("pcd0000")
 
         def full(path, text):
@@ -641,20 +645,20 @@ def test_failed_saves_and_exports_say_why_and_lose_nothing(labelled, told, monke
         write = labels_module.atomic_write_text
         monkeypatch.setattr(labels_module, "atomic_write_text", full)
         tab.view.mode = "draw"
-        app.drag(cid, "start", np.array([250.0, 300]), np.array([250.0, 300]))
-        app.drag(cid, "end", np.array([250.0, 300]), np.array([300.0, 260]))
+        app.edit.drag(cid, "start", np.array([250.0, 300]), np.array([250.0, 300]))
+        app.edit.drag(cid, "end", np.array([250.0, 300]), np.array([300.0, 260]))
         assert told[-1][1] == "Not saved" and "No space left on device" in told[-1][2] and "pcd0000.json" in told[-1][2]
         assert store.read("pcd0000") == saved and len(tab.view.undo["pcd0000"]) == 1
-        app.undo(cid)  # an undo that cannot be written stays on the stack
+        app.edit.undo(cid)  # an undo that cannot be written stays on the stack
         assert told[-1][1] == "Not undone" and len(tab.view.undo["pcd0000"]) == 1
         monkeypatch.setattr(labels_module, "atomic_write_text", write)  # the disk has room again
-        app.undo(cid)
+        app.edit.undo(cid)
         assert store.read("pcd0000")["added"] == []
 
         def no_room(self, out_dir):
             raise OSError(errno.ENOSPC, "No space left on device", str(out_dir))
         monkeypatch.setattr(labels_module.LabelStore, "export_cornell", no_room)
-        app.export(cid)
+        app.edit.export(cid)
         assert told[-1][1] == "Not exported" and "No space left on device" in told[-1][2]
 
 
@@ -666,7 +670,7 @@ def test_a_labels_folder_under_a_file_is_told_not_a_traceback(tmp_path, told):
     store = LabelStore(tmp_path / "file" / "labels", open_cornell(DEMO_ROOT))
     with running(Session(open_entries(DEMO_ROOT), untrained_detector(), labels=store)) as app, \
             raw_tabs(app, 1) as (tab,):
-        app.edit(tab.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
+        app.edit.apply(tab.client.client_id, lambda s, id: s.add(id, [300, 200, 30, 15, 0]))
         assert told[-1][1] == "Not saved" and "Not a directory" in told[-1][2]
 
 
@@ -675,10 +679,10 @@ def test_a_handle_dropped_outside_the_image_is_refused(labelled, told):
     with raw_tabs(app, 1) as (tab,):
         cid = tab.client.client_id
         tab.view.selected = ("gt_pos", "o0")
-        app.move_handle(cid, "centre", np.array([5000.0, 240.0]))
+        app.edit.move_handle(cid, "centre", np.array([5000.0, 240.0]))
         assert told[-1][1] == "Not saved" and "outside the 640x480 image" in told[-1][2]
         tab.view.selected = ("gt_pos", "o0")
-        app.move_handle(cid, "p1", np.array([np.nan, 240.0]))
+        app.edit.move_handle(cid, "p1", np.array([np.nan, 240.0]))
         assert told[-1][1] == "Not saved" and "finite" in told[-1][2]
         assert store.read("pcd0000")["revision"] == 0
 
@@ -728,7 +732,7 @@ def test_values_that_no_control_offers_are_refused(labelled, told):
     client.set(slider, 7.0)  # past the slider's range
     wait_for(lambda: any(t == "Refused" and "7.0" in body for _, t, body, _ in told), what="7.0 refused")
     assert tab.view.score_threshold == pytest.approx(0.3)
-    app.step(tab.client.client_id, 1)
+    app.browse.step(tab.client.client_id, 1)
     wait_for(lambda: tab.shown[0] == "pcd0001", what="the tab still renders")
     client.close()
 
@@ -737,10 +741,10 @@ def test_values_that_no_control_offers_are_refused(labelled, told):
 def test_after_a_model_switch_every_figure_follows_the_model(labelled):
     app, _ = labelled
     with raw_tabs(app, 1) as (tab,):
-        wait_for(lambda: len(app._scored()) == 30, timeout=120, what="scored with the first model")
+        wait_for(lambda: len(app.scored()) == 30, timeout=120, what="scored with the first model")
         wait_for(lambda: "scored 30 / 30 with shipped" in tab.handles["position"].content, what="the header")
         torch.manual_seed(1)
-        app._set_model(Detector(FCGN().eval(), AnchorConfig(), {}), "other")
+        app.retrain.set_model(Detector(FCGN().eval(), AnchorConfig(), {}), "other")
         wait_for(lambda: "model **other**" in tab.handles["position"].content, timeout=120, what="the new model named")
         # the header is drawn before the summary in one render: wait for both, not one then assert
         wait_for(lambda: "scored 30 / 30 with other" in tab.handles["position"].content and
@@ -749,7 +753,7 @@ def test_after_a_model_switch_every_figure_follows_the_model(labelled):
         for e in app.session.entries:  # each image scored by each model (untrained heads: tiny outputs)
             assert not np.array_equal(app.session._predictions[(e.id, "shipped")].deltas,
                                       app.session._predictions[(e.id, "other")].deltas)
-        app.switch_model("shipped")  # back: its results are still cached, named as they are
+        app.retrain.switch_model("shipped")  # back: its results are still cached, named as they are
         wait_for(lambda: "model **shipped**" in tab.handles["position"].content and
                  "scored 30 / 30 with shipped" in tab.handles["position"].content, timeout=120,
                  what="back to the first model")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from grasp_viz.compare import Comparison, is_predictions_file, sign_test
+from grasp_viz.compare import Comparison, is_predictions_file, markdown, sign_test
 from grasp_viz.metric import overlap
 
 GT = np.array([[100.0, 100, 40, 20, 0]])
@@ -89,3 +89,15 @@ def test_mismatched_lengths_are_refused():
 
 def test_what_compare_names():
     assert is_predictions_file("runs/other.JSON") and not is_predictions_file("runs/best.pt")
+
+
+def test_panel_markdown_gives_each_cell_at_the_tabs_thresholds():
+    text = markdown(comparison(), "shipped", "v1", jaccard_threshold=0.35)
+    lines = text.splitlines()
+    assert lines[0] == "**A** shipped · **B** v1, paired on 6 images"
+    # at Jaccard 35 % A is right on a c f, B on a b e f: fixed b e, broken c
+    assert "A **50.0 %**, B **66.7 %** (+16.7 points; fixed by B 2, broken 1; sign test p = 1)" in lines[1]
+    assert "| Jaccard > 35 % | 50.0 | 66.7 | +16.7 | 2 / 1 | 1 |" in lines
+    assert "| Table II (Jaccard > 0.35) | A % | B % | B − A | fixed / broken | p |" in lines
+    assert "| angle < 20° | 33.3 | 66.7 | +33.3 | 3 / 1 | 0.625 |" in lines  # A also loses f: 22 deg off
+    assert "no labelled image" in markdown(Comparison([], [], []), "a", "b")

@@ -363,5 +363,5 @@ def test_the_app_shows_a_jacquard_roots_labels_and_edits_them(jacquard_root, tmp
     store = LabelStore(tmp_path / "labels", data)
     with running(Session(entries, untrained_detector(), labels=store)) as app, raw_tabs(app, 1) as (tab,):
         assert len(tab.drawn["gt_pos"][1]) == len(data[entries[0].id].pos)
-        app.edit(tab.client.client_id, lambda s, id: s.add(id, [320.0, 240.0, 60.0, 20.0, 15.0]))
+        app.edit.apply(tab.client.client_id, lambda s, id: s.add(id, [320.0, 240.0, 60.0, 20.0, 15.0]))
         wait_for(lambda: len(tab.labels) == len(data[entries[0].id].pos) + 1, what="the added label drawn")

@@ -107,27 +107,27 @@ def test_the_app_shows_and_scores_another_detectors_predictions(tmp_path):
     session = Session(open_entries(DEMO_ROOT), untrained_detector(), model="predictions baseline.json",
                       predictions=predictions)
     with running(session, score=True) as app, raw_tabs(app, 1) as (tab,):
-        assert app.retrainer is None  # retraining is for the embedded model
+        assert app.retrain.retrainer is None  # retraining is for the embedded model
         layers_note = tab.handles["external"].content
         assert "the embedded model's" in layers_note
         assert "predictions for 20 of 30 images; 10 without predictions (first: pcd0020r.png)" in layers_note
-        wait_for(lambda: len(app._scored()) == 30, timeout=120, what="every image scored")
+        wait_for(lambda: len(app.scored()) == 30, timeout=120, what="every image scored")
         s = app.session.scored("pcd0003")
         np.testing.assert_allclose(s.prediction.grasps, predictions["pcd0003r.png"].grasps)
         assert s.top1 == 0 and len(s.anchors) == 600  # the embedded model's anchors, for their layers
         tab.view.layers |= {"anchors", "matched"}
         tab.view.filter = "failures"
         app.mark(tab.client.client_id)
-        scored = app._scored()
+        scored = app.scored()
         failures = filtered_ids(app.session.entries, scored, tab.view)
         assert set(DATA.ids[20:]) <= set(failures) and app.session.scored("pcd0025").top1 is None
         wait_for(lambda: "model **predictions baseline.json**" in tab.handles["position"].content, what="the header")
         wait_for(lambda: tab.shown and tab.shown[0] in failures, what="a failure drawn")
-        app.show(tab.client.client_id, "pcd0003")
+        app.browse.show(tab.client.client_id, "pcd0003")
         wait_for(lambda: tab.shown and tab.shown[0] == "pcd0003" and "pred" in tab.drawn, what="pcd0003 drawn")
         assert tab.drawn["pred"][1].tolist() == [0, 1]  # both scores >= 0.3, best first
         tab.view.layers = {"predictions"}  # a click then hits the prediction, not a smaller GT
         app.mark(tab.client.client_id)
         wait_for(lambda: "gt_pos" not in tab.drawn, what="predictions only")
-        app.click(tab.client.client_id, predictions["pcd0003r.png"].grasps[0, :2])
+        app.selection.click(tab.client.client_id, predictions["pcd0003r.png"].grasps[0, :2])
         wait_for(lambda: "from the predictions file" in tab.handles["details"].content, what="the details")

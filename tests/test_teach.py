@@ -66,6 +66,26 @@ def test_iou_matching_misses_a_thin_turned_grasp_that_the_paper_matches():
 
 
 def test_walkthrough_cites_the_equations():
-    text = " ".join(t for _, t in WALKTHROUGH)
+    text = " ".join(page.text for page in WALKTHROUGH)
     for ref in ("eq. (2)", "Eqs. (3)-(5)", "Sec. IV-C", "Sec. IV-B"):
         assert ref in text
+
+
+def test_page_7_says_why_the_paper_rule_gives_a_gt_no_positive():
+    from grasp_viz.teach import iou_text
+
+    paper, iou = np.array([True, False, False]), np.array([True, False, False])
+    text = iou_text(paper, iou, outside=np.array([False, True, False]), size=54)
+    assert text.startswith("**IoU ≥ 0.5 with horizontal 54 px anchors** gives a positive to 1 of 3 GTs (GT 0); "
+                           "the paper's rule to 1 (GT 0).")
+    assert "GT 1: centre outside the network input, so the paper's rule has no cell for it." in text
+    assert "GT 2: its anchor went to a nearer GT." in text
+    inside = iou_text(np.array([True, True]), np.array([False, True]), np.array([False, False]), 54)
+    assert "outside" not in inside and "nearer" not in inside
+
+
+def test_each_walkthrough_page_names_overlays_that_exist():
+    from grasp_viz.app.teach import TEACH
+
+    assert all(page.layers and set(page.layers) <= set(TEACH) for page in WALKTHROUGH)
+    assert WALKTHROUGH[6].layers == ("gt", "iou") and "centre is inside" in WALKTHROUGH[6].text

@@ -3,15 +3,15 @@ import pytest
 import torch
 
 from grasp_viz.anchors import AnchorConfig
-from grasp_viz.app import ray_to_pixel, rectangle_segments
+from grasp_viz.app.scene import ray_to_pixel, rectangle_segments
 from grasp_viz.detector import Detector
 from grasp_viz.geometry import jaccard
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries, score
-from grasp_viz.view import (View, cell_of_point, dataset_summary, details, filtered_ids, hit_test, image_summary,
-                            shown_predictions, top1_correct)
+from grasp_viz.view import (View, cell_of_point, dataset_summary, details, filtered_ids, hits, image_summary,
+                            next_hit, parse_id, shown_predictions, top1_correct)
 
 
 @pytest.fixture(scope="module")
@@ -43,14 +43,14 @@ def test_scored_matches_the_library_matching(session):
     assert (d <= 16 + 1e-6).all()
 
 
-def test_hit_test_picks_the_smallest_containing_rectangle():
+def test_hits_put_the_smallest_containing_rectangle_first():
     big = np.array([[100.0, 100, 80, 40, 0]])
     small = np.array([[100.0, 100, 20, 10, 30], [300.0, 300, 20, 10, 0]])
     layers = {"gt_pos": (big, np.array([0])), "pred": (small, np.array([17, 42]))}
-    assert hit_test((101, 100), layers) == ("pred", 17)
-    assert hit_test((130, 110), layers) == ("gt_pos", 0)
-    assert hit_test((300, 300), layers) == ("pred", 42)
-    assert hit_test((500, 10), layers) is None
+    assert hits((101, 100), layers) == [("pred", 17), ("gt_pos", 0)]
+    assert hits((130, 110), layers) == [("gt_pos", 0)]
+    assert hits((300, 300), layers) == [("pred", 42)]
+    assert hits((500, 10), layers) == []
 
 
 def test_cell_of_point_uses_the_crop_and_the_ceil_rule():
@@ -88,7 +88,7 @@ def test_filters_and_summaries(session):
     assert correct.sum() + wrong.sum() == 6
     s, entry = scored["pcd0000"], session.entries[0]
     assert f"GTs: {len(entry.pos)} positive" in image_summary(s, entry, View())
-    assert "**Prediction** (anchor 7)" in details(s, entry, ("pred", 7))
+    assert "**Selected: prediction** (anchor 7)" in details(s, entry, ("pred", 7))
     assert "matched anchor(s)" in details(s, entry, ("gt_pos", 0))
 
 
@@ -132,3 +132,94 @@ def test_handles_and_edits_by_hand():
     assert e.tolist() == pytest.approx([80, 30, 40, 10, -90])
     assert edit_grasp(g, "centre", (10, 20)).tolist() == [10, 20, 40, 10, 0]
     assert edit_grasp(g, "jaw", (130, 62)).tolist() == pytest.approx([100, 50, 40, 24, 0])
+
+
+def test_parse_id_takes_a_cornell_number_in_any_spelling():
+    ids = {"pcd0150": 0, "pcd0000": 1, "photo": 2}
+    for typed in ("150", "0150", "pcd0150", " pcd0150 ", "PCD0150"):
+        assert parse_id(typed, ids) == "pcd0150", typed
+    assert parse_id("0", ids) == "pcd0000" and parse_id("photo", ids) == "photo"
+    for typed in ("151", "pcd9999", "pcd", "1.5e2", "-150", ""):
+        assert parse_id(typed, ids) is None, typed
+
+
+def test_a_repeated_click_cycles_predictions_and_labels_before_negatives():
+    big, small, neg = [100.0, 100, 60, 40, 0], [100.0, 100, 20, 10, 0], [100.0, 100, 10, 8, 0]
+    layers = {"gt_neg": (np.array([neg]), np.array([0])),
+              "gt_pos": (np.array([big]), np.array(["o3"], dtype=object)),
+              "pred": (np.array([small, [300.0, 300, 20, 10, 0]]), np.array([7, 8]))}
+    under = hits([100.0, 100], layers)
+    assert under == [("pred", 7), ("gt_pos", "o3"), ("gt_neg", 0)]  # the negative is smallest, yet last
+    assert next_hit(under, ("pred", 7), repeat=True) == ("gt_pos", "o3")
+    assert next_hit(under, ("gt_neg", 0), repeat=True) == ("pred", 7)  # round again
+    assert next_hit(under, ("gt_pos", "o3"), repeat=False) == ("pred", 7)  # a click elsewhere starts over
+    assert next_hit([], ("pred", 7), repeat=True) is None and hits([0.0, 0], layers) == []
+
+
+def _deuteranope(rgb):
+    """Machado et al. (2009) full deuteranopia on linear RGB."""
+    linear = (np.asarray(rgb, float) / 255) ** 2.2
+    m = np.array([[0.367322, 0.860646, -0.227968], [0.280085, 0.672501, 0.047413], [-0.011820, 0.042940, 0.968881]])
+    return 255 * np.clip(linear @ m.T, 0, 1) ** (1 / 2.2)
+
+
+def test_the_overlay_palette_stays_distinct_for_colour_blind_eyes_and_on_white():
+    from grasp_viz.app.teach import TEACH
+    from grasp_viz.view import STYLES, WHITE
+
+    # top-1 is its prediction class drawn thicker: same colour, on purpose
+    colours = {name: c for name, (_, c, _) in STYLES.items() if not name.startswith("top1")}
+    names = list(colours)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert np.linalg.norm(np.subtract(colours[a], colours[b])) > 60, (a, b)
+    assert STYLES["top1_ok"][1] == STYLES["pred_ok"][1] and STYLES["top1_wrong"][1] == STYLES["pred_wrong"][1]
+    assert STYLES["top1_ok"][2] > STYLES["pred_ok"][2]
+    assert STYLES["crop"][1] != WHITE
+    for a, b in (("pred_ok", "pred_wrong"), ("gt_pos", "gt_neg"), ("gt_pos", "corrected"),
+                 ("anchors", "cell_anchors"), ("pred_wrong", "gt_neg")):
+        assert np.linalg.norm(_deuteranope(colours[a]) - _deuteranope(colours[b])) > 40, (a, b)
+    for name, (_, c, _) in TEACH.items():  # the Teach tab's own colours
+        assert min(np.linalg.norm(np.subtract(c, b)) for b in colours.values()) > 60, name
+    teach = [c for _, c, _ in TEACH.values()]
+    assert min(np.linalg.norm(np.subtract(a, b)) for i, a in enumerate(teach) for b in teach[i + 1:]) > 60
+
+
+def test_the_legend_shows_every_style_once():
+    from grasp_viz.view import LAYERS, STYLES, legend_html
+
+    html = legend_html(STYLES)
+    for text, colour, _ in STYLES.values():
+        assert html.count(f">{text}<") == 1 and f"rgb{colour}" in html
+    assert not any("rgb" in label for label in LAYERS.values())
+
+
+def test_retrain_progress_says_step_elapsed_and_time_left():
+    from grasp_viz.view import retrain_progress
+
+    assert retrain_progress(40, 150, 32.0) == "step 40 / 150 · 0:32 elapsed · about 1:28 left"  # 32/40 s a step
+    assert retrain_progress(0, 150, 3.0) == "step 0 / 150 · 0:03 elapsed · time left: after the first step"
+    assert retrain_progress(150, 150, 125.0) == "step 150 / 150 · 2:05 elapsed · about 0:00 left"
+
+
+def test_bar_outline_draws_each_bin_as_a_bar():
+    from grasp_viz.view import bar_outline
+
+    x, y = bar_outline(np.array([0.0, 0.5, 1.0]), np.array([2, 3]))
+    np.testing.assert_allclose(x, [0.05, 0.05, 0.45, 0.45, 0.55, 0.55, 0.95, 0.95])
+    np.testing.assert_allclose(y, [0, 2, 2, 0, 0, 3, 3, 0])
+    assert (np.diff(x) >= 0).all()  # uPlot wants x sorted
+
+
+def test_details_name_the_selection_its_place_and_a_labels_provenance(session):
+    from grasp_viz.labels import Label
+
+    s, entry = session.scored("pcd0000"), session.entries[0]
+    accepted = Label(entry.pos[0], "accepted", "a4", {}, "shipped model.pt", 0.871, "2026-01-02T03:04:05+00:00")
+    text = details(s, entry, ("gt_pos", 0), accepted, (2, 3))
+    assert text.startswith("**Selected: GT positive 0** — 2 of 3 under the click")
+    assert "- accepted prediction of shipped model.pt, score 0.871, 2026-01-02T03:04:05+00:00" in text
+    edited = Label(entry.pos[0], "added", "a5", {"edited_from": 2}, time="t")
+    assert "- edited copy of cpos row 2, t" in details(s, entry, ("gt_pos", 0), edited)
+    assert "- original (cpos row 1)" in details(s, entry, ("gt_pos", 0), Label(entry.pos[0], "original", "o1"))
+    assert "under the click" not in details(s, entry, ("pred", 3), None, (1, 1))

@@ -156,7 +156,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     from grasp_viz.app import serve
 
     serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels, args.predictions,
-          device=args.device, tta=args.tta)
+          device=args.device, tta=args.tta, compare=args.compare, cache=args.cache)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -293,6 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: $XDG_DATA_HOME/grasp-viz/labels/<dataset>-<hash>, never the dataset)")
     p.add_argument("--predictions", type=Path, metavar="FILE",
                    help="show another detector's predictions (the JSON that predict writes) instead of the model's")
+    p.add_argument("--compare", type=Path, metavar="CHECKPOINT_OR_PREDICTIONS",
+                   help="a second model (a checkpoint, or a .json of predictions) shown beside it: both top-1s, "
+                        "the filters fixed / broken by B and both wrong, paired Tables I and II")
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help="prediction cache: reopening a dataset runs no network (default: $XDG_CACHE_HOME/grasp-viz/predictions)")
     device_option(p)
     tta_option(p)
     p.set_defaults(run=cmd_serve)

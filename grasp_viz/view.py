@@ -1,8 +1,9 @@
 """What one browser tab looks at, and the pure logic the app draws from (no viser here).
 
 A ``View`` holds a tab's choices (image, layers, thresholds, selection). The functions below
-turn a ``Scored`` image and a ``View`` into what to draw, what a click hits and the summaries;
-the app only draws their results.
+turn a ``Scored`` image (every candidate) or the ``Result`` of each image (its top-1: the
+filters and the dataset figures) and a ``View`` into what to draw, what a click hits and the
+summaries; the app only draws their results.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import numpy as np
 from grasp_viz.geometry import contains, grasp_from_opening, jaccard
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, is_correct
-from grasp_viz.session import Entry, Scored
+from grasp_viz.causes import CAUSES, cause_counts
+from grasp_viz.session import Entry, Result, Scored, top1_result
 
 # The Okabe & Ito (2008) colour-blind-safe palette (plus black and greys): distinct for the
 # common colour-vision deficiencies, and each visible on Cornell's white table or on an object.
@@ -42,6 +44,8 @@ STYLES = {
     "pred_wrong": ("prediction, wrong", ORANGE, 2.0),
     "top1_ok": ("top-1, correct", SKY_BLUE, 5.0),
     "top1_wrong": ("top-1, wrong", ORANGE, 5.0),
+    "top1_b_ok": ("B's top-1, correct (--compare)", BLUE, 3.5),
+    "top1_b_wrong": ("B's top-1, wrong (--compare)", YELLOW, 3.5),
     "crop": ("network input crop", BLACK, 2.0),
     "grid": ("feature grid", GREY, 1.0),
     "anchors": ("all anchors", LIGHT_GREY, 1.0),
@@ -51,6 +55,8 @@ STYLES = {
 }
 DEFAULT_LAYERS = {"gt_pos", "gt_neg", "crop", "predictions"}
 FILTERS = ("all", "failures", "successes")
+CAUSE_FILTERS = tuple(f"failures: {cause}" for cause in CAUSES)  # causes.failure_cause
+COMPARE_FILTERS = ("fixed by B", "broken by B", "both wrong")  # with a second model (serve --compare)
 SCORE_BINS = np.linspace(0, 1, 11)  # the score histogram's bin edges
 
 
@@ -69,6 +75,9 @@ class View:
     selected: tuple[str, int] | None = None  # ("pred", anchor) | ("gt_pos", uid) | ("gt_neg", row)
     last_click: tuple[float, float] | None = None  # pixel of the last click: a repeat there cycles
     tab: str = "Browse"  # the side panel's tab on screen
+    gallery: bool = False  # thumbnails of the filtered images in place of the image
+    gallery_sort: str = "id"  # gallery.SORT_KEYS
+    gallery_page: int = 0
     teach: bool = True  # teaching overlays on (drawn in the Teach tab only)
     teach_all: bool = False  # every teaching overlay, not only those of the walkthrough page
     teach_gt: int = 0  # the GT the teaching panel explains
@@ -81,14 +90,31 @@ class View:
     redo: dict[str, list] = field(default_factory=dict)
 
 
-def filtered_ids(entries: list[Entry], scored: dict[str, Scored], view: View) -> list[str]:
-    """Ids shown under the tab's filter. Failures / successes need the image scored already
-    (the app scores all images in the background); unscored ones are left out until then."""
+def filters(compare: bool = False) -> tuple[str, ...]:
+    """The filter dropdown's options: all, failures, successes, failures by cause, and with a
+    second model the paired ones."""
+    return FILTERS + CAUSE_FILTERS + (COMPARE_FILTERS if compare else ())
+
+
+def filtered_ids(entries: list[Entry], results: dict[str, Result], view: View, comparison=None) -> list[str]:
+    """Ids shown under the tab's filter, in dataset order, at the tab's thresholds. Every filter
+    but "all" needs the image scored already (``results``: the session's top-1 per image; the
+    app scores all images in the background); unscored ones are left out until then. The
+    paired filters read ``comparison`` (``compare.Comparison``; none: nothing)."""
+    j, a = view.jaccard_threshold, view.angle_threshold
     if view.filter == "all":
         return [e.id for e in entries]
+    if view.filter in COMPARE_FILTERS:
+        if comparison is None:
+            return []
+        lists = {"fixed by B": comparison.fixed, "broken by B": comparison.broken, "both wrong": comparison.both_wrong}
+        return lists[view.filter](j, a)
+    labelled = [e.id for e in entries if e.id in results and e.pos is not None]
+    if view.filter in CAUSE_FILTERS:
+        kind = view.filter.removeprefix("failures: ")
+        return [id for id in labelled if (cause := results[id].cause(j, a)) is not None and cause.kind == kind]
     want = view.filter == "successes"
-    return [e.id for e in entries if e.id in scored and e.pos is not None
-            and top1_correct(scored[e.id], view) == want]
+    return [id for id in labelled if results[id].correct(j, a) == want]
 
 
 def shown_predictions(s: Scored, view: View) -> np.ndarray:
@@ -250,22 +276,26 @@ def image_summary(s: Scored, entry: Entry, view: View) -> str:
         return "\n".join(lines + ["- top-1: WRONG (no prediction)"])
     best = s.jaccard[top].max() if s.jaccard.shape[1] else 0.0
     lines.append(f"- top-1: {'correct' if top1_correct(s, view) else 'WRONG'} (score {s.prediction.scores[top]:.3f}, best Jaccard {best:.3f})")
+    cause = top1_result(s.prediction, entry.pos).cause(view.jaccard_threshold, view.angle_threshold)
+    if cause is not None:
+        lines.append(f"- why: {cause.text}")
     return "\n".join(lines)
 
 
-def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View,
+def dataset_summary(entries: list[Entry], results: dict[str, Result], view: View,
                     unreadable: int = 0) -> tuple[str, dict]:
     """Markdown with Tables I and II at the tab's thresholds, and the data for two plots:
-    accuracy against the Jaccard threshold, and the score histogram of correct vs wrong top-1s.
-    ``unreadable`` images are counted and left out of every figure."""
-    done = [e for e in entries if e.id in scored and e.pos is not None]
+    accuracy against the Jaccard threshold, and the score histogram of correct vs wrong top-1s;
+    the failures by cause (``causes.failure_cause``). ``results``: the session's top-1 per scored
+    image. ``unreadable`` images are counted and left out of every figure."""
+    done = [e for e in entries if e.id in results and e.pos is not None]
     skipped = f", {unreadable} unreadable and left out" if unreadable else ""
     if not done:
         return f"No labelled image scored yet{skipped}.", {}
-    top = [scored[e.id] for e in done]
+    top = [results[e.id] for e in done]
 
     def accuracy(j, a):
-        return float(np.mean([top1_correct(s, view, j, a) for s in top]))
+        return float(np.mean([r.correct(j, a) for r in top]))
 
     row = " ".join(f"{100 * accuracy(j, view.angle_threshold):.1f}" for j in TABLE_I_JACCARDS)
     col = " ".join(f"{100 * accuracy(view.jaccard_threshold, a):.1f}" for a in (30.0, 25.0, 20.0, 15.0, 10.0))
@@ -275,10 +305,12 @@ def dataset_summary(entries: list[Entry], scored: dict[str, Scored], view: View,
         f"**{100 * accuracy(view.jaccard_threshold, view.angle_threshold):.1f} %**",
         f"- Table I (angle < {view.angle_threshold:.0f}°), Jaccard > 20/25/30/35 %: {row}",
         f"- Table II (Jaccard > {view.jaccard_threshold:.2f}), angle < 30/25/20/15/10°: {col}",
+        "- failures by cause: " + ", ".join(f"{kind} {n}" for kind, n in cause_counts(
+            r.cause(view.jaccard_threshold, view.angle_threshold) for r in top).items()),
     ])
     thresholds = np.linspace(0.1, 0.6, 11)
-    ok = np.array([top1_correct(s, view) for s in top])
-    scores = np.array([s.prediction.scores[s.top1] if s.top1 is not None else 0.0 for s in top])
+    ok = np.array([r.correct(view.jaccard_threshold, view.angle_threshold) for r in top])
+    scores = np.array([0.0 if r.top1 is None else r.score for r in top])
     bins = SCORE_BINS
     plots = {
         "jaccard": (thresholds, np.array([100 * accuracy(j, view.angle_threshold) for j in thresholds])),

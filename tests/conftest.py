@@ -6,6 +6,13 @@ import pytest
 SHARED = Path(__file__).resolve().parents[2] / "shared"  # beside the checkout
 
 
+@pytest.fixture(scope="session", autouse=True)
+def prediction_cache_home(tmp_path_factory):
+    """Every ``serve`` of the tests (in this process or a child) caches its predictions in a
+    folder of the test run, not in the user's ``~/.cache``."""
+    os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("xdg-cache"))
+
+
 @pytest.fixture(scope="session")
 def cornell_root() -> Path:
     """The real Cornell root named by GRASP_VIZ_CORNELL (CI sets it; there a missing one fails)."""

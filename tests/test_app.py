@@ -79,11 +79,11 @@ def browser_page(browser, app):
 
 
 @contextlib.contextmanager
-def running(session, score=False):
-    """The app's threads as ``serve`` runs them (the background scorer only with ``score``),
-    stopped and joined at the end."""
+def running(session, score=False, compare=None):
+    """The app's threads as ``serve`` runs them (the background scorer only with ``score``;
+    ``compare``: model B's session), stopped and joined at the end."""
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    app = App(server, session)
+    app = App(server, session, compare=compare)
     threads = [threading.Thread(target=target, daemon=True)
                for target in (app.run, app.retrain.watch, *([app.score_all] if score else []))]
     for thread in threads:
@@ -195,10 +195,14 @@ def test_serve_reports_the_port_it_really_took_and_stops(capsys, tmp_path):
     port = busy.getsockname()[1]
     ready, stop = threading.Event(), threading.Event()
     thread = threading.Thread(target=serve, args=(DEMO_ROOT / "pcd0003r.png", checkpoint),
-                              kwargs={"port": port, "ready": ready, "stop": stop})
+                              kwargs={"port": port, "ready": ready, "stop": stop, "compare": checkpoint,
+                                      "cache": tmp_path / "cache"})
     thread.start()
     assert ready.wait(60)
+    # the background scorer caches the image's prediction on disk: a reopen runs no network
+    wait_for(lambda: len(list((tmp_path / "cache").rglob("*.npz"))) == 1, what="the prediction cached")
     out = capsys.readouterr().out
+    assert "comparing with model.pt (B)" in out
     assert f"port {port} is busy: viser moved to " in out
     moved = int(out.split("viser moved to ")[1].split()[0])
     assert f"serving 1 images from {DEMO_ROOT / 'pcd0003r.png'} at http://127.0.0.1:{moved}" in out
@@ -606,8 +610,7 @@ def test_an_unreadable_image_is_marked_skipped_and_told(tmp_path, told):
             tab.view.filter = "failures"
             app.mark(cid)
             wait_for(lambda: tab.shown and tab.shown[0] != "pcd0004", what="the failure filter")
-            from grasp_viz.view import filtered_ids
-            assert "pcd0004" not in filtered_ids(app.session.entries, app.scored(), tab.view)
+            assert "pcd0004" not in app.shown_ids(tab.view)
 
 
 def test_a_tampered_corrections_file_shows_its_image_read_only(labelled, told):

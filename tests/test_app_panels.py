@@ -24,7 +24,7 @@ def test_jump_reads_any_spelling_leaves_the_filter_and_tells_errors_in_red(label
         app.browse.jump(cid, "pcd0003")
         wait_for(lambda: tab.shown and tab.shown[0] == "pcd0003", what="pcd0003")
         tab.view.filter = "successes"  # an untrained model: no success, the filter shows nothing
-        assert "pcd0007" not in filtered_ids(app.session.entries, app.scored(), tab.view)
+        assert "pcd0007" not in app.shown_ids(tab.view)
         app.browse.jump(cid, "0007")
         wait_for(lambda: tab.shown and tab.shown[0] == "pcd0007", what="0007, the filter left")
         assert tab.view.filter == "all" == tab.handles["filter"].value

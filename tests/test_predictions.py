@@ -100,7 +100,6 @@ def test_the_app_shows_and_scores_another_detectors_predictions(tmp_path):
     from test_app import raw_tabs, running, untrained_detector, wait_for
 
     from grasp_viz.session import Session, open_entries
-    from grasp_viz.view import filtered_ids
 
     baseline_file(tmp_path / "baseline.json", DATA.ids[:20], corners=False)
     predictions = load_predictions(tmp_path / "baseline.json")
@@ -118,8 +117,7 @@ def test_the_app_shows_and_scores_another_detectors_predictions(tmp_path):
         tab.view.layers |= {"anchors", "matched"}
         tab.view.filter = "failures"
         app.mark(tab.client.client_id)
-        scored = app.scored()
-        failures = filtered_ids(app.session.entries, scored, tab.view)
+        failures = app.shown_ids(tab.view)
         assert set(DATA.ids[20:]) <= set(failures) and app.session.scored("pcd0025").top1 is None
         wait_for(lambda: "model **predictions baseline.json**" in tab.handles["position"].content, what="the header")
         wait_for(lambda: tab.shown and tab.shown[0] in failures, what="a failure drawn")

@@ -10,7 +10,10 @@ from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries, score
-from grasp_viz.view import (View, cell_of_point, dataset_summary, details, filtered_ids, hits, image_summary,
+from grasp_viz.causes import CAUSES
+from grasp_viz.compare import Comparison
+from grasp_viz.metric import overlap
+from grasp_viz.view import (CAUSE_FILTERS, View, cell_of_point, dataset_summary, details, filtered_ids, hits, image_summary,
                             next_hit, parse_id, shown_predictions, top1_correct)
 
 
@@ -74,14 +77,39 @@ def test_filters_and_summaries(session):
     for entry in session.entries[:6]:
         session.scored(entry.id)
     scored = {e.id: session.cached(e.id) for e in session.entries[:6]}
+    results = session.results()
+    assert list(results) == list(scored)
     view = View(filter="failures")
-    failures = filtered_ids(session.entries, scored, view)
+    failures = filtered_ids(session.entries, results, view)
     view.filter = "successes"
-    successes = filtered_ids(session.entries, scored, view)
+    successes = filtered_ids(session.entries, results, view)
     assert sorted(failures + successes) == sorted(scored)
-    assert all(top1_correct(scored[i], view) for i in successes)
-    text, plots = dataset_summary(session.entries, scored, View())
+    assert all(top1_correct(scored[i], view) for i in successes) and failures
+    assert not any(top1_correct(scored[i], view) for i in failures)
+    # the failures by cause split the failures, each named by its own rule
+    by_cause = []
+    for name in CAUSE_FILTERS:
+        view.filter = name
+        ids = filtered_ids(session.entries, results, view)
+        assert all(results[i].cause().kind == name.removeprefix("failures: ") for i in ids)
+        by_cause += ids
+    assert sorted(by_cause) == sorted(failures)
+    text, plots = dataset_summary(session.entries, results, View())
     assert "6 of 30 images scored" in text
+    counts = {kind: sum(results[i].cause().kind == kind for i in failures) for kind in CAUSES}
+    assert "- failures by cause: " + ", ".join(f"{k} {n}" for k, n in counts.items()) in text
+    failed = failures[0]
+    summary = image_summary(scored[failed], session.entry(failed), View())
+    assert f"- why: {results[failed].cause().text}" in summary
+    # the paired filters list the comparison's images at the tab's thresholds; none without one
+    gt = session.entry(failed).pos[:1]
+    a, b = results[failed].overlap, overlap(gt, gt)  # wrong, right
+    comparison = Comparison(["x", "y"], [a, b], [b, a])
+    view.filter = "fixed by B"
+    assert filtered_ids(session.entries, results, view, comparison) == ["x"]
+    view.filter = "broken by B"
+    assert filtered_ids(session.entries, results, view, comparison) == ["y"]
+    assert filtered_ids(session.entries, results, view) == []
     x, acc = plots["jaccard"]
     assert (np.diff(acc) <= 1e-9).all()  # accuracy cannot rise with a stricter Jaccard threshold
     _, correct, wrong = plots["scores"]

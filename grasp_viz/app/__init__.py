@@ -36,11 +36,15 @@ __all__ = ["App", "Tab", "allowed", "ray_to_pixel", "rectangle_segments", "refus
 
 def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, full_image: bool = False,
           labels=None, predictions=None, ready: threading.Event | None = None,
-          stop: threading.Event | None = None, device: str = "auto", tta: bool = False) -> None:
+          stop: threading.Event | None = None, device: str = "auto", tta: bool = False, compare=None,
+          cache: Path | None = None) -> None:
     """Run the tool until Ctrl-C / SIGTERM (or ``stop`` is set). A labelled Cornell root gets
     a label store in ``labels`` (default: ``labels.default_labels_dir``). With ``predictions``
     (a file as ``predict`` writes it) another detector's grasps are shown and scored. ``tta``:
-    the model's test-time augmentation (``detector.py``), kept for the models a retrain adopts."""
+    the model's test-time augmentation (``detector.py``), kept for the models a retrain adopts.
+    ``compare``: a second checkpoint or predictions file shown beside it (``app/compare.py``).
+    ``cache``: the folder of the prediction cache (default ``cache.default_cache_dir()``), so
+    that reopening a dataset runs no network."""
     import signal
 
     from grasp_viz.cornell import open_cornell
@@ -68,13 +72,20 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
         external = load_predictions(predictions)
         print(coverage(*matched(external, [e.image_path.name for e in entries], predictions), len(entries)))
         name = f"predictions {Path(predictions).name}"
-    session = Session(entries, detector, full_image=full_image, labels=store, model=name, predictions=external)
+    from grasp_viz.cache import default_cache_dir
+    from grasp_viz.session import second_model
+
+    session = Session(entries, detector, full_image=full_image, labels=store, model=name, predictions=external,
+                      cache_dir=cache or default_cache_dir())
+    other = None if compare is None else second_model(session, compare, device)
+    if other is not None:
+        print(f"comparing with {other.model} (B)")
     server = viser.ViserServer(host=host, port=port, verbose=False)
     real = server.get_port()
     if real != port:
         print(f"port {port} is busy: viser moved to {real}")
     print(f"grasp-viz serving {len(session.entries)} images from {dataset} at http://{host}:{real}", flush=True)
-    app = App(server, session, host)
+    app = App(server, session, host, compare=other)
     threads = [threading.Thread(target=app.run, name="render", daemon=True),
                threading.Thread(target=app.score_all, name="score-all", daemon=True),
                threading.Thread(target=app.retrain.watch, name="retrain-watch", daemon=True)]

@@ -9,7 +9,7 @@ import numpy as np
 from grasp_viz.app.panel import Frame, Panel, Tab
 from grasp_viz.app.scene import OVERLAY_Z, grid_segments, to_image
 from grasp_viz.predictions import coverage, matched
-from grasp_viz.view import (FILTERS, LAYERS, STYLES, View, filtered_ids, image_summary, legend_html, parse_id,
+from grasp_viz.view import (LAYERS, STYLES, View, filters, image_summary, legend_html, parse_id,
                             shown_predictions)
 
 NEXT_KEY, PREVIOUS_KEY = "N", "P"  # not W/A/S/D/Q/E or the arrows: viser's camera uses those
@@ -30,7 +30,7 @@ class BrowsePanel(Panel):
                 h["jump"] = gui.add_text("Jump to id", "", hint="150, 0150 or pcd0150; Enter or Go")
                 gui.add_button("Go").on_click(app.guarded(cid, "Go", lambda _: form.submit()))
             form.on_submit(app.guarded(cid, "Jump to id", lambda _: self.jump(cid, h["jump"].value)))
-            h["filter"] = on(gui.add_dropdown("Show", FILTERS, initial_value=view.filter),
+            h["filter"] = on(gui.add_dropdown("Show", filters(app.compare is not None), initial_value=view.filter),
                              lambda v: self.set_filter(view, v))
             gui.add_button("Reset view").on_click(app.guarded(cid, "Reset view", lambda _: app.reset_camera(tab)))
             h["image"] = gui.add_markdown("")
@@ -55,7 +55,7 @@ class BrowsePanel(Panel):
     # --- navigation ----------------------------------------------------------------------
 
     def set_filter(self, view: View, value: str) -> None:
-        view.filter, view.index = value, 0
+        view.filter, view.index, view.gallery_page = value, 0, 0
 
     def step(self, client_id: int, delta: int) -> None:
         tab = self.app.tabs[client_id]
@@ -74,7 +74,13 @@ class BrowsePanel(Panel):
         if image_id is None:
             app.tell(client_id, "Unknown id", f"no image is called {text.strip()!r} (try 150, 0150 or pcd0150)")
             return
-        ids = filtered_ids(session.entries, app.scored(), tab.view)
+        self.open(client_id, image_id)
+
+    def open(self, client_id: int, image_id: str) -> None:
+        """Show an image: under the tab's filter if it is among its images, else with the
+        filter off, saying so."""
+        app, tab = self.app, self.app.tabs[client_id]
+        ids = app.shown_ids(tab.view)
         if image_id not in ids:
             app.tell(client_id, "Filter off", f"{image_id} is not among the '{tab.view.filter}' images: "
                      "showing all images", error=False)

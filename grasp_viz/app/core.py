@@ -28,8 +28,10 @@ import numpy as np
 import viser
 
 from grasp_viz.app.browse import BrowsePanel
+from grasp_viz.app.compare import ComparePanel
 from grasp_viz.app.dataset import DatasetPanel
 from grasp_viz.app.edit import EditPanel
+from grasp_viz.app.gallery import GalleryPanel
 from grasp_viz.app.panel import Frame, Tab
 from grasp_viz.app.retrain import RetrainPanel
 from grasp_viz.app.review import ReviewPanel
@@ -38,8 +40,9 @@ from grasp_viz.app.selection import SelectionPanel
 from grasp_viz.app.teach import TeachPanel
 from grasp_viz.cornell import CornellFormatError
 from grasp_viz.detector import input_transform
-from grasp_viz.session import Scored, Session
-from grasp_viz.view import filtered_ids
+from grasp_viz.compare import Comparison
+from grasp_viz.session import Scored, Session, compare_sessions
+from grasp_viz.view import COMPARE_FILTERS, filtered_ids
 
 log = logging.getLogger("grasp_viz")
 
@@ -95,8 +98,10 @@ def refuse_foreign_origins(server: viser.ViserServer, bind_host: str) -> None:
 
 
 class App:
-    def __init__(self, server: viser.ViserServer, session: Session, host: str = "127.0.0.1"):
+    def __init__(self, server: viser.ViserServer, session: Session, host: str = "127.0.0.1",
+                 compare: Session | None = None):
         self.server, self.session = server, session
+        self.compare = compare  # model B beside the shown model (serve --compare), scored after it
         self.tabs: dict[int, Tab] = {}
         self.dirty: set[int] = set()
         self.wake = threading.Condition()
@@ -114,11 +119,11 @@ class App:
         camera.up, camera.position, camera.look_at = (0.0, -1.0, 0.0), (w / 2, h / 2, -CAMERA_DISTANCE), (w / 2, h / 2, 0.0)
         camera.fov, camera.near, camera.far = float(2 * np.arctan(0.575 * h / CAMERA_DISTANCE)), 1.0, 10 * CAMERA_DISTANCE
         self.browse, self.selection, self.edit = BrowsePanel(self), SelectionPanel(self), EditPanel(self)
-        self.review, self.retrain = ReviewPanel(self), RetrainPanel(self)
+        self.review, self.retrain, self.gallery = ReviewPanel(self), RetrainPanel(self), GalleryPanel(self)
         # Every panel, in the order of its folders and of its drawing (the selection's highlight
         # over the browse overlays); a new panel is its module and one entry here.
         self.panels = (self.browse, self.selection, self.edit, self.review, self.retrain, DatasetPanel(self),
-                       TeachPanel(self))
+                       ComparePanel(self), TeachPanel(self), self.gallery)
         server.on_client_connect(self._connect)
         server.on_client_disconnect(lambda client: self.tabs.pop(client.client_id, None))
 
@@ -236,8 +241,18 @@ class App:
     # --- the render thread ---------------------------------------------------------------
 
     def scored(self) -> dict[str, Scored]:
-        """Every image scored so far with the current model (no network run)."""
+        """Every image scored so far with the current model, every candidate of each (no
+        network run; built again past the session's memory bound): what the review queue needs."""
         return {e.id: s for e in self.session.entries if (s := self.session.cached(e.id)) is not None}
+
+    def comparison(self) -> Comparison | None:
+        """Model A (shown) against B on the images both have scored; None without a B."""
+        return None if self.compare is None else compare_sessions(self.session, self.compare)
+
+    def shown_ids(self, view) -> list[str]:
+        """The ids under a tab's filter (``view.filtered_ids``), from the top-1 of each image."""
+        paired = view.filter in COMPARE_FILTERS
+        return filtered_ids(self.session.entries, self.session.results(), view, self.comparison() if paired else None)
 
     def run(self) -> None:
         """Render dirty tabs until ``stop()``; call from a thread of its own (or the main one).
@@ -277,7 +292,7 @@ class App:
                     continue
                 scored_any = True
                 try:
-                    self.session.scored(entry.id)
+                    self.session.result(entry.id)  # the top-1 only: the full Scored is built on a visit
                 except CornellFormatError:
                     pass  # the session remembers it as unreadable; the panel says so
                 except Exception as error:
@@ -286,12 +301,35 @@ class App:
                 if time.monotonic() - last > 1.0:
                     self.mark()
                     last = time.monotonic()
+            if self.compare is not None and not self.stopped.is_set() and not self.rescore.is_set():
+                scored_any |= self._score_b(last)
             if scored_any:
                 self.mark()
             for client_id, tab in list(self.tabs.items()):
                 if tab.shown is not None and self.session.revision(tab.shown[0]) != tab.revision:
                     self.mark(client_id)
             self.rescore.wait(timeout=1.0)  # a model change starts the next pass at once
+
+    def _score_b(self, last: float) -> bool:
+        """One pass of model B over the images it has not scored (``score_all``); whether any."""
+        b, any_new = self.compare, False
+        for entry in b.entries:
+            if self.stopped.is_set() or self.rescore.is_set():
+                break
+            if entry.id in b.failed or b.predicted(entry.id):
+                continue
+            any_new = True
+            try:
+                b.result(entry.id)
+            except CornellFormatError:
+                pass
+            except Exception as error:
+                log.error("scoring %s with %s failed", entry.id, b.model, exc_info=error)
+                b.failed[entry.id] = f"cannot be scored: {type(error).__name__}: {error}"
+            if time.monotonic() - last > 1.0:
+                self.mark()
+                last = time.monotonic()
+        return any_new
 
     def stop(self) -> None:
         self.stopped.set()
@@ -304,9 +342,11 @@ class App:
         (counted from the same ``scored`` as the figures drawn with it)."""
         total, unreadable = len(self.session.entries), len(self.session.failed)
         scoring = f"scored {len(scored)} / {total} with {self.session.model}" + (f", {unreadable} unreadable" if unreadable else "")
+        if self.compare is not None:
+            scoring += f"  ·  B **{self.compare.model}**: scored {sum(self.compare.predicted(e.id) for e in self.compare.entries)} / {total}"
         return f"{position}  ·  model **{self.session.model}**  ·  {scoring}"
 
-    def _clear(self, tab: Tab) -> None:
+    def clear(self, tab: Tab) -> None:
         """Nothing on the image: no image and no overlay (every panel draws under /overlay),
         so that no header is shown over a picture it does not describe."""
         tab.client.scene.remove_by_name("/image")
@@ -315,11 +355,15 @@ class App:
 
     def render(self, tab: Tab) -> None:
         view, client, session = tab.view, tab.client, self.session
-        scored = self.scored()
-        ids = filtered_ids(session.entries, scored, view)
+        if view.gallery and view.tab == self.gallery.tab:  # the page of thumbnails in place of the image
+            self.gallery.render(tab)
+            tab.handles["position"].content = self._header(f"**Gallery** — '{view.filter}'", session.results())
+            return
+        scored = session.results()  # the top-1 of every image scored so far: filters and figures
+        ids = self.shown_ids(view)
         h = tab.handles
         if not ids:
-            self._clear(tab)
+            self.clear(tab)
             h["position"].content = self._header(f"**No image** under the filter '{view.filter}' yet", scored)
             return
         view.index %= len(ids)
@@ -329,13 +373,13 @@ class App:
             image = session.image(image_id)
             s = session.scored(image_id)  # inference on the first visit
         except CornellFormatError as error:
-            self._clear(tab)
+            self.clear(tab)
             h["position"].content = self._header(position, scored) + f"\n\n**This image cannot be shown**: {error}"
             return
         labels, read_only = session.labels_of(image_id)
         tab.labels = {label.uid: label for label in labels}
         tab.revision = session.revision(image_id)
-        scored[image_id] = s
+        scored[image_id] = session.result(image_id)
         entry = session.entry(image_id, labels)  # the same read as tab.labels: rows and uids agree
         sel = view.selected
         if sel is not None and sel[0] == "gt_pos" and sel[1] not in tab.labels:

@@ -11,7 +11,7 @@ import numpy as np
 import viser
 
 from grasp_viz.app.scene import Overlays
-from grasp_viz.session import Entry, Scored
+from grasp_viz.session import Entry, Result, Scored
 from grasp_viz.view import View
 
 if TYPE_CHECKING:
@@ -34,6 +34,8 @@ class Tab:
     reviewing: tuple[str, str, int] | None = None  # (image id, model, anchor) at the head of the review queue
     error: str | None = None  # the last render error told to this tab (told once, not every frame)
     under: list = field(default_factory=list)  # what the last click hit, in the order repeats cycle through
+    gallery: list = field(default_factory=list)  # ids of the gallery page on screen, tile by tile
+    gallery_state: tuple | None = None  # what that page shows (None: no page on screen)
     overlays: Overlays = field(init=False)
     # One control change at a time: its value is read and applied under it, so that a slow
     # one cannot land after a later one (the last value always wins).
@@ -57,7 +59,7 @@ class Frame:
     entry: Entry  # its labels, in the order (and with the uids) of ``Tab.labels``
     size: tuple[int, int]  # (H, W)
     matrix: np.ndarray  # (2, 3) image -> network input
-    figures: dict[str, Scored]  # every image scored so far, this one included: the figures' data
+    figures: dict[str, Result]  # the top-1 of every image scored so far, this one included: the figures' data
     new_image: bool  # the image changed since the last render of this tab
 
 

@@ -293,9 +293,18 @@ def dataset_summary(entries: list[Entry], results: dict[str, Result], view: View
     if not done:
         return f"No labelled image scored yet{skipped}.", {}
     top = [results[e.id] for e in done]
+    # Every (image, GT) pair's Jaccard and angle in one flat array, so that each threshold pair
+    # of the tables and the plot is a few array operations, not one call per image (10,000 images).
+    jaccards = np.concatenate([r.overlap.jaccard.reshape(-1) for r in top])
+    angles = np.concatenate([r.overlap.angle.reshape(-1) for r in top])
+    image = np.repeat(np.arange(len(top)), [r.overlap.jaccard.size for r in top])
+
+    def correct(j, a) -> np.ndarray:
+        """``(n,)`` bool: the metric per image (some single GT passes both tests)."""
+        return np.bincount(image[(jaccards > j) & (angles < a)], minlength=len(top)) > 0
 
     def accuracy(j, a):
-        return float(np.mean([r.correct(j, a) for r in top]))
+        return float(np.mean(correct(j, a)))
 
     row = " ".join(f"{100 * accuracy(j, view.angle_threshold):.1f}" for j in TABLE_I_JACCARDS)
     col = " ".join(f"{100 * accuracy(view.jaccard_threshold, a):.1f}" for a in (30.0, 25.0, 20.0, 15.0, 10.0))
@@ -306,10 +315,11 @@ def dataset_summary(entries: list[Entry], results: dict[str, Result], view: View
         f"- Table I (angle < {view.angle_threshold:.0f}°), Jaccard > 20/25/30/35 %: {row}",
         f"- Table II (Jaccard > {view.jaccard_threshold:.2f}), angle < 30/25/20/15/10°: {col}",
         "- failures by cause: " + ", ".join(f"{kind} {n}" for kind, n in cause_counts(
-            r.cause(view.jaccard_threshold, view.angle_threshold) for r in top).items()),
+            r.cause(view.jaccard_threshold, view.angle_threshold)
+            for r, right in zip(top, correct(view.jaccard_threshold, view.angle_threshold)) if not right).items()),
     ])
     thresholds = np.linspace(0.1, 0.6, 11)
-    ok = np.array([r.correct(view.jaccard_threshold, view.angle_threshold) for r in top])
+    ok = correct(view.jaccard_threshold, view.angle_threshold)
     scores = np.array([0.0 if r.top1 is None else r.score for r in top])
     bins = SCORE_BINS
     plots = {

@@ -176,7 +176,7 @@ def device_option(p) -> None:
 
 def tta_option(p) -> None:
     p.add_argument("--tta", action="store_true", help="test-time augmentation: rank the candidates by the vote "
-                   "of the input turned and mirrored (8 views, 8x the network's time; not in the paper)")
+                   "of the input turned and mirrored (8 views in one batch; not in the paper)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -96,8 +96,8 @@ def vote(grasps: np.ndarray, scores: np.ndarray, inside: np.ndarray, voters: int
     for view in range(1, len(grasps)):
         candidates = np.flatnonzero(inside[view])
         best = candidates[np.argsort(-scores[view][candidates], kind="stable")[:voters]]
-        agree = ((jaccard(grasps[0], grasps[view][best]) > AGREE_JACCARD)
-                 & (angle_difference(grasps[0][:, None, 4], grasps[view][best][None, :, 4]) < AGREE_ANGLE))
+        turned = angle_difference(grasps[0][:, None, 4], grasps[view][best][None, :, 4]) < AGREE_ANGLE  # (A, voters)
+        agree = jaccard(grasps[0], grasps[view][best], where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
         total += np.where(agree, scores[view][best][None, :], 0.0).max(axis=1, initial=0.0)
     return total / len(grasps)
 

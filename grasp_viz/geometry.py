@@ -102,7 +102,7 @@ def _norm(v):
     return (v[..., 0] ** 2 + v[..., 1] ** 2) ** 0.5
 
 
-def jaccard(a, b) -> np.ndarray:
+def jaccard(a, b, where: np.ndarray | None = None) -> np.ndarray:
     """Exact Jaccard index (intersection over union) of rotated rectangles.
 
     Pairs whose circumscribed circles are apart are 0 without polygon work, which keeps an
@@ -111,6 +111,7 @@ def jaccard(a, b) -> np.ndarray:
     Args:
         a: ``(M, 5)`` grasps.
         b: ``(N, 5)`` grasps.
+        where: ``(M, N)`` bool, the pairs wanted (default: all); the others are 0 unworked.
     Returns:
         ``(M, N)`` float64 in ``[0, 1]``.
     """
@@ -121,7 +122,8 @@ def jaccard(a, b) -> np.ndarray:
     radius_a = np.hypot(a[:, 2], a[:, 3]) / 2  # (M,)
     radius_b = np.hypot(b[:, 2], b[:, 3]) / 2  # (N,)
     dist = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])  # (M, N)
-    i, j = np.nonzero(dist < radius_a[:, None] + radius_b[None, :])
+    near = dist < radius_a[:, None] + radius_b[None, :]
+    i, j = np.nonzero(near if where is None else near & where)
     if len(i) == 0:
         return out
     poly_a = shapely.polygons(grasps_to_corners(a))

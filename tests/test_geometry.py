@@ -193,6 +193,8 @@ def test_jaccard_matrix_shape_symmetry_range_and_empty():
     assert jaccard(np.zeros((0, 5)), b).shape == (0, 20)
     assert jaccard(a, np.zeros((0, 5))).shape == (30, 0)
     assert jaccard(torch.tensor(a), torch.tensor(b)) == pytest.approx(m)
+    where = np.random.default_rng(3).random((30, 20)) < 0.3  # only some pairs: the rest are 0
+    np.testing.assert_array_equal(jaccard(a, b, where=where), np.where(where, m, 0.0))
 
 
 def _cv2_rect(g):

@@ -1,18 +1,16 @@
 """The panels' behaviour (issue 13), on raw tabs (no browser) unless a layout is checked."""
 
 import io
-import threading
 import time
 import zipfile
 
 import numpy as np
-import pytest
 
 from test_app import RawTab, browser, browser_page, labelled, raw_tabs, running, told, untrained_detector, wait_for  # noqa: F401
 
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries
-from grasp_viz.view import View, filtered_ids, handle_points
+from grasp_viz.view import View, handle_points
 
 
 def test_jump_reads_any_spelling_leaves_the_filter_and_tells_errors_in_red(labelled, told):

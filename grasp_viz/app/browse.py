@@ -66,8 +66,7 @@ class BrowsePanel(Panel):
     def jump(self, client_id: int, text: str) -> None:
         """Go to the image a user typed ("150", "0150", "pcd0150"), among all images: one the
         filter hides is shown with the filter off, and the user is told so."""
-        app = self.app
-        tab, session = app.tabs[client_id], app.session
+        app, session = self.app, self.app.session
         if not text.strip():
             return
         image_id = parse_id(text, session.index_of)

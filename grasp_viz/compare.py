@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, TABLE_II_ANGLES, Overlap
+from grasp_viz.metric import (ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, TABLE_II_ANGLES, Overlap,
+                              images_correct)
 
 PREDICTIONS_SUFFIX = ".json"  # what --compare names: a predictions file, else a checkpoint
 
@@ -75,9 +76,8 @@ class Comparison:
     def correct(self, jaccard_threshold=JACCARD_THRESHOLD,
                 angle_threshold=ANGLE_THRESHOLD) -> tuple[np.ndarray, np.ndarray]:
         """``(n,)`` bool per image for A, and for B."""
-        def hits(overlaps):
-            return np.array([bool(o.correct(jaccard_threshold, angle_threshold).any()) for o in overlaps], bool)
-        return hits(self.a), hits(self.b)
+        return (images_correct(self.a, jaccard_threshold, angle_threshold),
+                images_correct(self.b, jaccard_threshold, angle_threshold))
 
     def _ids(self, want_a: bool, want_b: bool, jaccard_threshold: float, angle_threshold: float) -> list[str]:
         a, b = self.correct(jaccard_threshold, angle_threshold)

@@ -51,6 +51,18 @@ def top1_overlaps(top1, gts_per_image) -> list[Overlap]:
     return [overlap(np.empty((0, 5)) if p is None else p, g) for p, g in zip(top1, gts_per_image)]
 
 
+def images_correct(overlaps: list[Overlap], jaccard_threshold=JACCARD_THRESHOLD,
+                   angle_threshold=ANGLE_THRESHOLD) -> np.ndarray:
+    """``(n,)`` bool: whether each image's top-1 passes (its ``Overlap`` is ``(1, G)``, or
+    ``(0, G)`` without a prediction). Every (image, GT) pair goes into one flat array, so a
+    threshold pair costs a few array operations, not one call per image (10,000 images)."""
+    jaccards = np.concatenate([np.zeros(0)] + [o.jaccard.reshape(-1) for o in overlaps])
+    angles = np.concatenate([np.zeros(0)] + [o.angle.reshape(-1) for o in overlaps])
+    image = np.repeat(np.arange(len(overlaps)), [o.jaccard.size for o in overlaps])
+    hit = (jaccards > jaccard_threshold) & (angles < angle_threshold)
+    return np.bincount(image[hit], minlength=len(overlaps)) > 0
+
+
 def accuracy(overlaps: list[Overlap], jaccard_threshold=JACCARD_THRESHOLD,
              angle_threshold=ANGLE_THRESHOLD) -> float:
     """Fraction of images whose top-1 prediction is correct."""

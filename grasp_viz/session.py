@@ -26,7 +26,7 @@ import torch
 
 from grasp_viz.augment import warp_grasps
 from grasp_viz.cache import PredictionCache
-from grasp_viz.causes import CONFIDENT_SCORE, Cause, cause_counts, failure_cause
+from grasp_viz.causes import CONFIDENT_SCORE, Cause, failure_cause
 from grasp_viz.compare import Comparison, is_predictions_file
 from grasp_viz.cornell import CornellFormatError, is_labelled_root, list_images, load_image, open_cornell
 from grasp_viz.detector import Detector, Prediction, input_transform
@@ -311,19 +311,6 @@ class Session:
         order: no network run (at most a disk cache read, for an image whose labels changed)."""
         with self._lock:
             return {e.id: self.result(e.id) for e in self.entries if (e.id, self.model) in self._results}
-
-    def causes(self, jaccard_threshold=JACCARD_THRESHOLD, angle_threshold=ANGLE_THRESHOLD,
-               confident=CONFIDENT_SCORE) -> dict[str, Cause]:
-        """Why each failed labelled image of ``results()`` fails, by id (the filters' lists)."""
-        labelled = {e.id for e in self.entries if e.pos is not None}
-        found = {id: r.cause(jaccard_threshold, angle_threshold, confident) for id, r in self.results().items()
-                 if id in labelled}
-        return {id: cause for id, cause in found.items() if cause is not None}
-
-    def cause_counts(self, jaccard_threshold=JACCARD_THRESHOLD, angle_threshold=ANGLE_THRESHOLD,
-                     confident=CONFIDENT_SCORE) -> dict[str, int]:
-        """Failed labelled images per cause, every cause listed (``causes.CAUSES`` order)."""
-        return cause_counts(self.causes(jaccard_threshold, angle_threshold, confident).values())
 
     def predicted(self, id: str) -> bool:
         """Whether the current model's prediction of image ``id`` is done."""

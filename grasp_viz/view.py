@@ -14,7 +14,7 @@ import numpy as np
 
 from grasp_viz.geometry import contains, grasp_from_opening, jaccard
 from grasp_viz.matching import UNMATCHED
-from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, is_correct
+from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, images_correct, is_correct
 from grasp_viz.causes import CAUSES, cause_counts
 from grasp_viz.session import Entry, Result, Scored, top1_result
 
@@ -44,14 +44,18 @@ STYLES = {
     "pred_wrong": ("prediction, wrong", ORANGE, 2.0),
     "top1_ok": ("top-1, correct", SKY_BLUE, 5.0),
     "top1_wrong": ("top-1, wrong", ORANGE, 5.0),
-    "top1_b_ok": ("B's top-1, correct (--compare)", BLUE, 3.5),
-    "top1_b_wrong": ("B's top-1, wrong (--compare)", YELLOW, 3.5),
     "crop": ("network input crop", BLACK, 2.0),
     "grid": ("feature grid", GREY, 1.0),
     "anchors": ("all anchors", LIGHT_GREY, 1.0),
     "cell_anchors": ("chosen cell's anchors", BLUE, 2.5),
     "matched": ("matched anchor → its GT", YELLOW, 3.0),
     "selected": ("selected", WHITE, 4.0),  # over a black halo: visible on white too
+}
+# Model B's top-1 with --compare (the compare panel's legend). Their colours are those of two
+# layers that are off by default (the chosen cell's anchors, the matched anchors).
+COMPARE_STYLES = {
+    "top1_b_ok": ("B's top-1, correct", BLUE, 3.5),
+    "top1_b_wrong": ("B's top-1, wrong", YELLOW, 3.5),
 }
 DEFAULT_LAYERS = {"gt_pos", "gt_neg", "crop", "predictions"}
 FILTERS = ("all", "failures", "successes")
@@ -123,14 +127,12 @@ def shown_predictions(s: Scored, view: View) -> np.ndarray:
     return order[:view.top_k]
 
 
-def top1_correct(s: Scored, view: View, jaccard_threshold: float | None = None, angle_threshold: float | None = None) -> bool:
-    """The rectangle metric for the top-1 at the view's thresholds (or those given); an
-    image without labels or without any prediction fails."""
+def top1_correct(s: Scored, view: View) -> bool:
+    """The rectangle metric for the top-1 at the view's thresholds; an image without labels
+    or without any prediction fails."""
     if s.jaccard.shape[1] == 0 or s.top1 is None:
         return False
-    j = view.jaccard_threshold if jaccard_threshold is None else jaccard_threshold
-    a = view.angle_threshold if angle_threshold is None else angle_threshold
-    return bool(s.correct(j, a)[s.top1])
+    return bool(s.correct(view.jaccard_threshold, view.angle_threshold)[s.top1])
 
 
 def cell_of_point(point, grid: tuple[int, int], matrix: np.ndarray, stride: int) -> int | None:
@@ -293,19 +295,12 @@ def dataset_summary(entries: list[Entry], results: dict[str, Result], view: View
     if not done:
         return f"No labelled image scored yet{skipped}.", {}
     top = [results[e.id] for e in done]
-    # Every (image, GT) pair's Jaccard and angle in one flat array, so that each threshold pair
-    # of the tables and the plot is a few array operations, not one call per image (10,000 images).
-    jaccards = np.concatenate([r.overlap.jaccard.reshape(-1) for r in top])
-    angles = np.concatenate([r.overlap.angle.reshape(-1) for r in top])
-    image = np.repeat(np.arange(len(top)), [r.overlap.jaccard.size for r in top])
-
-    def correct(j, a) -> np.ndarray:
-        """``(n,)`` bool: the metric per image (some single GT passes both tests)."""
-        return np.bincount(image[(jaccards > j) & (angles < a)], minlength=len(top)) > 0
+    overlaps = [r.overlap for r in top]
 
     def accuracy(j, a):
-        return float(np.mean(correct(j, a)))
+        return float(np.mean(images_correct(overlaps, j, a)))
 
+    ok = images_correct(overlaps, view.jaccard_threshold, view.angle_threshold)
     row = " ".join(f"{100 * accuracy(j, view.angle_threshold):.1f}" for j in TABLE_I_JACCARDS)
     col = " ".join(f"{100 * accuracy(view.jaccard_threshold, a):.1f}" for a in (30.0, 25.0, 20.0, 15.0, 10.0))
     text = "\n".join([
@@ -316,10 +311,9 @@ def dataset_summary(entries: list[Entry], results: dict[str, Result], view: View
         f"- Table II (Jaccard > {view.jaccard_threshold:.2f}), angle < 30/25/20/15/10°: {col}",
         "- failures by cause: " + ", ".join(f"{kind} {n}" for kind, n in cause_counts(
             r.cause(view.jaccard_threshold, view.angle_threshold)
-            for r, right in zip(top, correct(view.jaccard_threshold, view.angle_threshold)) if not right).items()),
+            for r, right in zip(top, ok) if not right).items()),
     ])
     thresholds = np.linspace(0.1, 0.6, 11)
-    ok = correct(view.jaccard_threshold, view.angle_threshold)
     scores = np.array([0.0 if r.top1 is None else r.score for r in top])
     bins = SCORE_BINS
     plots = {

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from grasp_viz.geometry import jaccard
-from grasp_viz.metric import accuracy, is_correct, overlap, paper_tables, top1_overlaps
+from grasp_viz.metric import accuracy, images_correct, is_correct, overlap, paper_tables, top1_overlaps
 
 GT = np.array([[100.0, 100, 40, 20, 0]])
 
@@ -62,3 +62,16 @@ def test_paper_tables_on_a_hand_built_set():
 def test_mismatched_lengths_raise():
     with pytest.raises(ValueError, match="2 predictions for 1 images"):
         top1_overlaps([GT[0], GT[0]], [GT])
+
+
+def test_images_correct_is_the_metric_of_each_image_at_once():
+    gts = np.array([[100.0, 100, 40, 20, 0], [200.0, 100, 40, 20, 90]])
+    tops = [gts[0], gts[1] + [0, 0, 0, 0, 40], None, gts[0] + [30, 0, 0, 0, 0]]  # right, 40 deg off, none, far
+    overlaps = [overlap(np.zeros((0, 5)) if t is None else t, gts) for t in tops]
+    assert images_correct(overlaps).tolist() == [True, False, False, False]
+    assert images_correct(overlaps, angle_threshold=45).tolist() == [True, True, False, False]
+    assert images_correct([]).tolist() == []
+    rng = np.random.default_rng(0)  # and the per-image rule on random ones, at several thresholds
+    many = [overlap(np.c_[rng.uniform(90, 110, 2)[None], [[40, 20, rng.uniform(-30, 30)]]], gts) for _ in range(50)]
+    for j, a in ((0.25, 30), (0.5, 10), (0.1, 45)):
+        assert images_correct(many, j, a).tolist() == [bool(o.correct(j, a).any()) for o in many]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from grasp_viz.anchors import AnchorConfig
-from grasp_viz.causes import ANGLE, MISSING_LABEL, NO_PREDICTION, OFF_OBJECT, SIZE_OFFSET
+from grasp_viz.causes import ANGLE, MISSING_LABEL, NO_PREDICTION, OFF_OBJECT, SIZE_OFFSET, cause_counts
 from grasp_viz.cornell import open_cornell
 from grasp_viz.detector import Detector, checkpoint_dict
 from grasp_viz.labels import LabelStore
@@ -52,12 +52,12 @@ def test_results_and_causes_of_a_hand_made_set(detector):
     assert results["pcd0000"].correct() and results["pcd0000"].cause() is None
     assert results["pcd0001"].score == 0.9 and np.array_equal(results["pcd0001"].top1, FAR)
     assert results["pcd0002"].top1 is None and np.isnan(results["pcd0002"].score)
-    causes = a.causes()
-    assert {id: c.kind for id, c in causes.items()} == {"pcd0001": OFF_OBJECT, "pcd0002": NO_PREDICTION}
-    assert a.cause_counts() == {ANGLE: 0, SIZE_OFFSET: 0, OFF_OBJECT: 1, MISSING_LABEL: 0, NO_PREDICTION: 1}
+    causes = [r.cause() for r in results.values()]
+    assert [c and c.kind for c in causes] == [None, OFF_OBJECT, NO_PREDICTION]
+    assert cause_counts(causes) == {ANGLE: 0, SIZE_OFFSET: 0, OFF_OBJECT: 1, MISSING_LABEL: 0, NO_PREDICTION: 1}
     # The thresholds are the caller's: at Jaccard > 1.0 nothing passes, pcd0000 fails on size/offset
     # (the right angle on its own GT, Jaccard 1).
-    assert a.causes(jaccard_threshold=1.0)["pcd0000"].kind == SIZE_OFFSET
+    assert results["pcd0000"].cause(jaccard_threshold=1.0).kind == SIZE_OFFSET
 
 
 def test_a_result_is_the_scored_top1(detector):
@@ -75,7 +75,7 @@ def test_a_label_correction_rescores_at_once(detector, tmp_path):
     session = Session(ENTRIES, detector, labels=store, predictions=predictions({"pcd0001": FAR}))
     assert session.result("pcd0001").cause().kind == OFF_OBJECT
     store.add("pcd0001", FAR)  # the prediction was a good grasp after all
-    assert session.results()["pcd0001"].correct() and session.cause_counts()[OFF_OBJECT] == 0
+    assert session.results()["pcd0001"].correct() and session.result("pcd0001").cause() is None
     assert len(session.result("pcd0001").gts) == len(ENTRIES[1].pos) + 1
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from grasp_viz.app.panel import Frame, Panel, Tab
 from grasp_viz.compare import markdown
 from grasp_viz.session import compare_sessions
-from grasp_viz.view import STYLES, legend_html
+from grasp_viz.view import COMPARE_STYLES, legend_html
 
 
 class ComparePanel(Panel):
@@ -24,7 +24,7 @@ class ComparePanel(Panel):
             return
         gui, h = tab.client.gui, tab.handles
         with gui.add_folder("Compare A / B", expand_by_default=False):
-            h["compare_legend"] = gui.add_html(legend_html({k: STYLES[k] for k in ("top1_b_ok", "top1_b_wrong")}))
+            h["compare_legend"] = gui.add_html(legend_html(COMPARE_STYLES))
             h["compare"] = gui.add_markdown("")
 
     def draw(self, tab: Tab, frame: Frame) -> None:
@@ -35,7 +35,7 @@ class ComparePanel(Panel):
         shown = result is not None and result.top1 is not None and "predictions" in view.layers
         correct = shown and result.correct(view.jaccard_threshold, view.angle_threshold)
         for style, on in (("top1_b_ok", shown and correct), ("top1_b_wrong", shown and not correct)):
-            _, colour, width = STYLES[style]
+            _, colour, width = COMPARE_STYLES[style]
             tab.overlays.rects(f"/overlay/{style}", result.top1[None] if on else np.zeros((0, 5)), colour, on, width)
         comparison = compare_sessions(app.session, b)
         tab.handles["compare"].content = markdown(comparison, app.session.model, b.model, view.jaccard_threshold,

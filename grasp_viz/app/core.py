@@ -279,30 +279,13 @@ class App:
 
     def score_all(self) -> None:
         """Background: score every image with the current model -- and again for each new
-        model -- refreshing the figures as it goes. An image that cannot be scored is marked
-        (``session.failed``) and skipped; this thread never dies. Between passes it redraws
-        tabs whose image another process (a second ``serve`` on the same labels) changed."""
+        model -- then with model B (``--compare``), refreshing the figures as it goes. An image
+        that cannot be scored is marked (``session.failed``) and skipped; this thread never
+        dies. Between passes it redraws tabs whose image another process (a second ``serve``
+        on the same labels) changed."""
         while not self.stopped.is_set():
             self.rescore.clear()
-            model, last, scored_any = self.session.model, time.monotonic(), False
-            for entry in self.session.entries:
-                if self.stopped.is_set() or self.rescore.is_set():
-                    break
-                if entry.id in self.session.failed or self.session.predicted(entry.id):
-                    continue
-                scored_any = True
-                try:
-                    self.session.result(entry.id)  # the top-1 only: the full Scored is built on a visit
-                except CornellFormatError:
-                    pass  # the session remembers it as unreadable; the panel says so
-                except Exception as error:
-                    log.error("scoring %s with %s failed", entry.id, model, exc_info=error)
-                    self.session.failed[entry.id] = f"cannot be scored: {type(error).__name__}: {error}"
-                if time.monotonic() - last > 1.0:
-                    self.mark()
-                    last = time.monotonic()
-            if self.compare is not None and not self.stopped.is_set() and not self.rescore.is_set():
-                scored_any |= self._score_b(last)
+            scored_any = any([self._score_pass(s) for s in (self.session, self.compare) if s is not None])
             if scored_any:
                 self.mark()
             for client_id, tab in list(self.tabs.items()):
@@ -310,26 +293,27 @@ class App:
                     self.mark(client_id)
             self.rescore.wait(timeout=1.0)  # a model change starts the next pass at once
 
-    def _score_b(self, last: float) -> bool:
-        """One pass of model B over the images it has not scored (``score_all``); whether any."""
-        b, any_new = self.compare, False
-        for entry in b.entries:
+    def _score_pass(self, session: Session) -> bool:
+        """One pass of ``session``'s model over the images it has not scored, redrawing every
+        second; whether it scored any. It stops early on a stop or a model change."""
+        last, scored_any = time.monotonic(), False
+        for entry in session.entries:
             if self.stopped.is_set() or self.rescore.is_set():
                 break
-            if entry.id in b.failed or b.predicted(entry.id):
+            if entry.id in session.failed or session.predicted(entry.id):
                 continue
-            any_new = True
+            scored_any = True
             try:
-                b.result(entry.id)
+                session.result(entry.id)  # the top-1 only: the full Scored is built on a visit
             except CornellFormatError:
-                pass
+                pass  # the session remembers it as unreadable; the panel says so
             except Exception as error:
-                log.error("scoring %s with %s failed", entry.id, b.model, exc_info=error)
-                b.failed[entry.id] = f"cannot be scored: {type(error).__name__}: {error}"
+                log.error("scoring %s with %s failed", entry.id, session.model, exc_info=error)
+                session.failed[entry.id] = f"cannot be scored: {type(error).__name__}: {error}"
             if time.monotonic() - last > 1.0:
                 self.mark()
                 last = time.monotonic()
-        return any_new
+        return scored_any
 
     def stop(self) -> None:
         self.stopped.set()

@@ -11,6 +11,12 @@ Several GTs can land on one anchor (Cornell often labels nearby, parallel grasps
 anchor then takes the GT whose centre is nearest its own (ties: the lower GT index); it
 never regresses to an average of GTs (the co-author's code averages, which yields a grasp
 nobody labelled).
+
+Extra positives (``near`` > 0, not the paper's): a GT within ``near`` degrees of its bin's border
+is also positive for the anchor across that border, in the same cell. 52 % of folder 01's GTs
+lie within 10 deg of 0 or 90, the borders of the paper's k = 6 bins, so the commonest grasps
+were a positive on one anchor and a hard negative on its twin. Such a second match never takes
+an anchor from a GT whose own bin it is.
 """
 
 from __future__ import annotations
@@ -40,12 +46,13 @@ def assign(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig) -> to
     return torch.where(inside, anchor, torch.full_like(anchor, UNMATCHED))
 
 
-def match(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig) -> torch.Tensor:
+def match(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig, near: float = 0.0) -> torch.Tensor:
     """Per anchor, the index of the GT it is positive for.
 
     Args:
         gts: ``(G, 5)`` ground-truth grasps in input pixels.
         grid: ``(H, W)`` feature-map size.
+        near: degrees; a GT that close to its bin's border also matches the neighbouring bin.
     Returns:
         ``(H * W * k,)`` int64: a GT index, or ``UNMATCHED`` for negatives.
     """
@@ -57,10 +64,22 @@ def match(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig) -> tor
     if len(gt) == 0:
         return matches
     anchor = anchor[gt]
+    second = torch.zeros_like(anchor, dtype=torch.bool)
+    if near > 0:
+        # The anchor across the nearer border is the second nearest in angle: 180/k - d away
+        # when the own anchor is d away, and the border is 90/k - d away.
+        diff = angle_difference(gts[gt, 4:5], torch.tensor(config.angles)[None, :])  # (P, k)
+        own = (anchor % config.k)[:, None]
+        other = diff.scatter(1, own, torch.inf).argmin(dim=1)  # (P,)
+        close = 90.0 / config.k - diff.gather(1, own)[:, 0] < near
+        extra = anchor[close] - own[close, 0] + other[close]
+        gt, anchor = torch.cat([gt, gt[close]]), torch.cat([anchor, extra])
+        second = torch.cat([second, torch.ones_like(extra, dtype=torch.bool)])
     dist = (gts[gt, :2] - anchors[anchor, :2]).pow(2).sum(1)
-    # Nearest centre first, then group by anchor (both sorts stable): the first GT of
-    # each anchor's group wins.
+    # Nearest centre first, own bins before second matches, then group by anchor (all sorts
+    # stable): the first GT of each anchor's group wins.
     order = torch.argsort(dist, stable=True)
+    order = order[torch.argsort(second[order].long(), stable=True)]
     order = order[torch.argsort(anchor[order], stable=True)]
     anchor, gt = anchor[order], gt[order]
     first = torch.ones_like(anchor, dtype=torch.bool)

@@ -69,6 +69,9 @@ class TrainConfig:
     # Share of each batch drawn from the full images (dataset and extra roots) rather than the
     # crops; None: every training image as often as any other (crops are then 95 % of Cornell's).
     full_share: float | None = None
+    # Also match a GT this many degrees from its bin's border to the anchor across it (matching.match;
+    # not the paper's, which has one positive per GT).
+    border_positives: float = 0.0
     ignore_correct: bool = False  # mine no negative whose decoded box passes the metric (loss.not_wrong; not the paper's)
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
@@ -264,7 +267,7 @@ def train(cfg: TrainConfig) -> Path:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
             outputs = model(images.to(device).contiguous(memory_format=torch.channels_last))
         outputs = {key: value.float() if torch.is_tensor(value) else value for key, value in outputs.items()}
-        matches, deltas = targets(gts, outputs["grid"], anchors)  # the matching runs on the CPU
+        matches, deltas = targets(gts, outputs["grid"], anchors, cfg.border_positives)  # the matching runs on the CPU
         matches, deltas = matches.to(device), deltas.to(device)
         ignore = None
         if cfg.ignore_correct:  # checked among the 2 x 3N hardest: where the mining looks

@@ -145,3 +145,27 @@ def test_positives_on_the_augmented_cornell_crops(crops_root):
         _, g, _, _ = center_crop(load_image(crop.image_path), crop.grasps, scale=1 / SCALE)
         g = torch.tensor(g, dtype=torch.float32)
         assert match(g, GRID, CONFIG).tolist() == brute_force_match(g, CONFIG, GRID)
+
+
+def test_a_gt_near_a_bin_border_also_matches_the_anchor_across_it():
+    # 2 deg is 2 deg from the 0 deg border of the 15 and -15 bins (own bin: 15, 13 deg away);
+    # 22 deg is 8 deg from the 30 deg border (own: 15); -88 is 2 deg from the -90 border
+    # (own: -75; across it: 75, which wraps).
+    gts = torch.tensor([[100.0, 100, 40, 20, 2], [200.0, 100, 40, 20, 22], [100.0, 200, 40, 20, -88]])
+    assert positives(match(gts, GRID, CONFIG)) == {
+        anchor_index(3, 3, 15): 0, anchor_index(3, 6, 15): 1, anchor_index(6, 3, -75): 2}
+    assert positives(match(gts, GRID, CONFIG, near=5)) == {
+        anchor_index(3, 3, 15): 0, anchor_index(3, 3, -15): 0,
+        anchor_index(3, 6, 15): 1,  # 8 deg from its border: not within 5
+        anchor_index(6, 3, -75): 2, anchor_index(6, 3, 75): 2}
+    assert positives(match(gts, GRID, CONFIG, near=10))[anchor_index(3, 6, 45)] == 1
+
+
+def test_a_gt_exactly_on_a_border_gets_both_anchors_and_own_bins_win_over_second_matches():
+    on = torch.tensor([[100.0, 100, 40, 20, 0]])  # own: 15 (the earlier anchor), across: -15
+    assert positives(match(on, GRID, CONFIG, near=1)) == {anchor_index(3, 3, 15): 0, anchor_index(3, 3, -15): 0}
+    # GT 0 (-14 deg: own bin -15) is farther from the cell centre (112, 112) than GT 1 (1 deg,
+    # own bin 15, whose second match is -15); the -15 anchor still goes to GT 0, its own.
+    gts = torch.tensor([[100.0, 100, 40, 20, -14], [111.0, 111, 40, 20, 1]])
+    assert positives(match(gts, GRID, CONFIG, near=5)) == {anchor_index(3, 3, -15): 0, anchor_index(3, 3, 15): 1}
+    assert positives(match(gts[1:], GRID, CONFIG, near=5)) == {anchor_index(3, 3, 15): 0, anchor_index(3, 3, -15): 0}

@@ -190,8 +190,9 @@ class Detector:
         h, w = net_input.shape[:2]
         views = tta_views((h, w))[:8 if self.tta else 1]
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
-        batch = torch.stack([to_tensor(cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST))
-                             for view in views])
+        # The first is the identity (the plain input), not resampled: bench figure 1 counts its 0.5 ms.
+        batch = torch.stack([to_tensor(net_input)] + [
+            to_tensor(cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST)) for view in views[1:]])
         conv = next(p for p in self.model.parameters() if p.ndim == 4)  # the input follows the weights' layout
         layout = torch.channels_last if conv.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
         outputs = self.model(batch.to(conv.device).contiguous(memory_format=layout))

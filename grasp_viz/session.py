@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +120,8 @@ class Result:
     inside: bool  # whether it lies inside the network input
     gts: np.ndarray  # (G, 5) the positives it was compared with
     overlap: Overlap  # (1, G) its Jaccard and angle difference against each; (0, G) without a top-1
+    # cause() by thresholds: a cause filter asks every image at every render (250 us each)
+    _causes: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def correct(self, jaccard_threshold=JACCARD_THRESHOLD, angle_threshold=ANGLE_THRESHOLD) -> bool:
         """The rectangle metric (an image without GTs or without a prediction fails)."""
@@ -128,8 +130,10 @@ class Result:
     def cause(self, jaccard_threshold=JACCARD_THRESHOLD, angle_threshold=ANGLE_THRESHOLD,
               confident=CONFIDENT_SCORE) -> Cause | None:
         """Why it fails (``causes.failure_cause``), ``None`` when it passes."""
-        return failure_cause(self.top1, self.score, self.inside, self.gts, self.overlap,
-                             jaccard_threshold, angle_threshold, confident)
+        key = (jaccard_threshold, angle_threshold, confident)
+        if key not in self._causes:
+            self._causes[key] = failure_cause(self.top1, self.score, self.inside, self.gts, self.overlap, *key)
+        return self._causes[key]
 
 
 def top1_result(prediction: Prediction, gts: np.ndarray | None) -> Result:

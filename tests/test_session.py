@@ -103,3 +103,17 @@ def test_a_second_model_from_a_checkpoint(detector, tmp_path):
     b = second_model(a, tmp_path / "other.pt", device="cpu")
     assert b.model == "other.pt" and b.external is None and b.cache_dir == a.cache_dir
     assert b.detector.meta["path"] == str(tmp_path / "other.pt")
+
+
+def test_a_results_cause_is_worked_out_once_per_thresholds(monkeypatch):
+    import grasp_viz.session as session_module
+
+    calls = []
+    real = session_module.failure_cause
+    monkeypatch.setattr(session_module, "failure_cause", lambda *a: calls.append(a[-3:]) or real(*a))
+    gts = np.array([[100.0, 100, 40, 20, 0]])
+    result = session_module.Result(np.array([100.0, 100, 40, 20, 60]), 0.9, True, gts,
+                                   session_module.overlap(np.array([100.0, 100, 40, 20, 60]), gts))
+    assert result.cause().kind == result.cause().kind  # 60 deg off: an angle error, asked twice
+    assert result.cause(angle_threshold=70.0) is None  # other thresholds: worked out anew
+    assert len(calls) == 2 and calls[1][1] == 70.0

@@ -2,8 +2,9 @@
 
 Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both alike:
 
-1. end-to-end ``Detector.predict`` (crop, network, decode, map back) vs the backbone alone;
-   1b. in channels-last vs contiguous memory; 1c. with test-time augmentation vs without;
+1. end-to-end ``Detector.predict`` (crop, network, decode, map back) vs the backbone it runs;
+   1a. that backbone (batch norm folded) vs the trained one; 1b. predict in channels-last vs
+   contiguous memory; 1c. with test-time augmentation vs without;
 2. the paper's matching vs IoU matching (rotated Jaccard >= 0.5 with shapely) on the GTs of
    the dataset's centre crops;
 3. scoring a whole dataset with the rectangle metric (Tables I and II) vs one image;
@@ -31,9 +32,9 @@ import numpy as np
 import torch
 
 from grasp_viz.anchors import AnchorConfig
-from grasp_viz.augment import center_crop
+from grasp_viz.augment import OUT_SIZE, center_crop
 from grasp_viz.cornell import open_cornell
-from grasp_viz.data import GraspDataset, cornell_items, collate
+from grasp_viz.data import GraspDataset, cornell_items, collate, to_tensor
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
 from grasp_viz.loss import fcgn_loss, targets
 from grasp_viz.matching import match, match_iou
@@ -63,12 +64,18 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     items = cornell_items(dataset, dataset.ids)
     rows = []
 
-    # 1. predict end to end vs the backbone alone (both in the memory layout predict uses)
+    # 1. predict end to end vs the backbone it runs, on the same image (its normalised centre
+    # crop), both in the memory layout predict uses
     image = items[0].image
-    x = torch.rand(1, 3, 320, 320).contiguous(memory_format=torch.channels_last)
+    crop = center_crop(image, items[0].grasps, items[0].scale, OUT_SIZE)[0]
+    x = ((to_tensor(crop)[None] - detector.net.mean) / detector.net.std).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
-        ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.model.backbone(x), repeats)
+        ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.net.backbone(x), repeats)
     rows.append(line("1. predict vs backbone (1 image)", "predict", ta, "backbone", tb))
+    # 1a. the backbone predict runs (batch norm folded, network.fused) vs the trained one
+    with torch.inference_mode():
+        ta, tb = interleaved(lambda: detector.net.backbone(x), lambda: detector.model.backbone(x), repeats)
+    rows.append(line("1a. backbone: BN folded vs not", "folded", ta, "as trained", tb))
     # 1b. the same predict with the weights in the default (contiguous) layout
     plain = Detector(copy.deepcopy(detector.model).to(memory_format=torch.contiguous_format), detector.anchors, {})
     ta, tb = interleaved(lambda: detector.predict(image), lambda: plain.predict(image), repeats)

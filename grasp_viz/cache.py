@@ -2,7 +2,7 @@
 
 One file per image, model and input (``PredictionCache``)::
 
-    <directory>/v1-<grasp-viz version>/<model hash>-<crop|full>-<cpu|cuda>[-tta]/<image key>.npz
+    <directory>/v<VERSION>-<grasp-viz version>/<model hash>-<crop|full>-<cpu|cuda>[-tta]/<image key>.npz
 
 * ``model_hash``: SHA-256 of the architecture, the anchors and every weight, so a retrained
   checkpoint saved under an old name gets a folder of its own; test-time augmentation
@@ -47,7 +47,9 @@ from grasp_viz.detector import Detector, Prediction
 
 log = logging.getLogger(__name__)
 
-VERSION = 1  # of the file format; a new one starts a new folder
+# Of the file format and of predict's arithmetic; a new one starts a new folder. 2: predict runs
+# the network with its batch norms folded (network.fused), which rounds differently from 1.
+VERSION = 2
 
 
 def default_cache_dir() -> Path:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -32,7 +32,7 @@ from grasp_viz.coder import decode
 from grasp_viz.cornell import check_regular_file
 from grasp_viz.data import to_tensor
 from grasp_viz.geometry import angle_difference, grasps_to_corners, jaccard
-from grasp_viz.network import FCGN
+from grasp_viz.network import FCGN, fused
 from grasp_viz.paths import MODEL_DIR
 
 DEFAULT_CHECKPOINT = MODEL_DIR / "fcgn_mobilenet_v2.pt"
@@ -143,10 +143,16 @@ class Prediction:
 
 @dataclass
 class Detector:
-    model: FCGN
+    model: FCGN  # the weights, as trained (checkpoints and model hashes are made from it)
     anchors: AnchorConfig
     meta: dict  # the checkpoint's config, metrics and version, for display
     tta: bool = False  # test-time augmentation: scores are the views' votes (``vote``)
+    # What predict runs: ``model`` with its batch norms folded (``network.fused``), taken when the
+    # detector is made; a model whose weights change later needs a new Detector.
+    net: torch.nn.Module = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        self.net = fused(self.model)
 
     @classmethod
     def load(cls, path: str | Path | None = None, device: str = "cpu", tta: bool = False) -> "Detector":
@@ -193,9 +199,9 @@ class Detector:
         # The first is the identity (the plain input), not resampled: bench figure 1 counts its 0.5 ms.
         batch = torch.stack([to_tensor(net_input)] + [
             to_tensor(cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST)) for view in views[1:]])
-        conv = next(p for p in self.model.parameters() if p.ndim == 4)  # the input follows the weights' layout
+        conv = next(p for p in self.net.parameters() if p.ndim == 4)  # the input follows the weights' layout
         layout = torch.channels_last if conv.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
-        outputs = self.model(batch.to(conv.device).contiguous(memory_format=layout))
+        outputs = self.net(batch.to(conv.device).contiguous(memory_format=layout))
         outputs = {key: value.float().cpu() if torch.is_tensor(value) else value for key, value in outputs.items()}
         grasps, scores = decode_outputs(outputs, self.anchors)
         grasps, scores = grasps.double().numpy(), scores.double().numpy()  # (V, A, 5), (V, A)

@@ -17,6 +17,8 @@ index ``(row * W + col) * k + a``.
 
 from __future__ import annotations
 
+import copy
+import warnings
 from functools import partial
 from pathlib import Path
 
@@ -254,6 +256,25 @@ class FCGN(nn.Module):
             "logits": flatten_anchors(self.cls_head(features), self.k),  # (B, H'*W'*k, 2)
             "grid": (h, w),
         }
+
+
+def fused(model: nn.Module) -> nn.Module:
+    """An inference copy of ``model``, in eval mode; an ``FCGN``'s backbone with each batch norm
+    folded into the convolution before it (torch.fx), in the weights' memory layout.
+
+    The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in 0.65x
+    the backbone's CPU time (MobileNetV2, one 320 px image, 2 threads: 16 against 25 ms). The
+    copy is a snapshot: weights changed later are not in it.
+    """
+    with warnings.catch_warnings():  # torch.utils.mkldnn, which it imports, calls a deprecated torch.jit API
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from torch.fx.experimental.optimization import fuse
+    net = copy.deepcopy(model).eval()
+    if isinstance(net, FCGN):
+        conv = next(p for p in net.backbone.parameters() if p.ndim == 4)
+        channels_last = conv.is_contiguous(memory_format=torch.channels_last)
+        net.backbone = fuse(net.backbone).to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    return net
 
 
 def load_imagenet(backbone_or_model: nn.Module, path: str | Path) -> None:

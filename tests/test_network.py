@@ -164,3 +164,25 @@ def test_load_imagenet_reports_wrong_shapes(tmp_path):
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"1 wrong-shape \(e\.g\. conv1\.weight\)"):
         load_imagenet(ResNet(18), path)
+
+
+@pytest.mark.parametrize("backbone", ["mobilenet_v2", "resnet18", "resnet50"])
+def test_the_fused_inference_copy_gives_the_same_outputs_without_batch_norms(backbone):
+    from grasp_viz.network import fused
+
+    torch.manual_seed(0)
+    model = FCGN(backbone).train()
+    for m in model.modules():  # statistics and affine parameters a trained model would have
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5), m.bias.data.uniform_(-0.2, 0.2)
+    model.eval()
+    x = torch.rand(2, 3, 96, 128)
+    fast = fused(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original untouched
+    with torch.no_grad():
+        a, b = model(x), fast(x)
+    assert a["grid"] == b["grid"] == (3, 4)
+    for key in ("deltas", "logits"):
+        torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-4)

@@ -196,7 +196,7 @@ class Detector:
         h, w = net_input.shape[:2]
         views = tta_views((h, w))[:8 if self.tta else 1]
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
-        # The first is the identity (the plain input), not resampled: bench figure 1 counts its 0.5 ms.
+        # The first is the identity: the plain input, not resampled.
         batch = torch.stack([to_tensor(net_input)] + [
             to_tensor(cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST)) for view in views[1:]])
         conv = next(p for p in self.net.parameters() if p.ndim == 4)  # the input follows the weights' layout

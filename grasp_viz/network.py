@@ -262,9 +262,9 @@ def fused(model: nn.Module) -> nn.Module:
     """An inference copy of ``model``, in eval mode; an ``FCGN``'s backbone with each batch norm
     folded into the convolution before it (torch.fx), in the weights' memory layout.
 
-    The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in 0.65x
-    the backbone's CPU time (MobileNetV2, one 320 px image, 2 threads: 16 against 25 ms). The
-    copy is a snapshot: weights changed later are not in it.
+    The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in about
+    0.6x the backbone's CPU time (MobileNetV2, one 320 px image, 2 threads: 13.6 against 22.5 ms,
+    bench figure 1a). The copy is a snapshot: weights changed later are not in it.
     """
     with warnings.catch_warnings():  # torch.utils.mkldnn, which it imports, calls a deprecated torch.jit API
         warnings.simplefilter("ignore", DeprecationWarning)

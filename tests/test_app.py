@@ -726,8 +726,18 @@ def test_values_that_no_control_offers_are_refused(labelled, told):
     wait_for(lambda: len(app.tabs) == 1 and next(iter(app.tabs.values())).shown, what="the tab")
     (tab,) = app.tabs.values()
     tab.view.teach = True
-    client.set(tab.handles["teach_gt"], "GT -99")
-    wait_for(lambda: any(t == "Refused" and "GT -99" in body for _, t, body, _ in told), what="the refusal")
+    # A render in progress may put the dropdown back to a valid value before the callback reads
+    # it (viser stores the client's value first): then nothing is applied and nothing told, and
+    # the next send is a change again. Under a loaded CI machine that happened once in 497 tests.
+    refused = lambda: any(t == "Refused" and "GT -99" in body for _, t, body, _ in told)  # noqa: E731
+    for _ in range(10):
+        client.set(tab.handles["teach_gt"], "GT -99")
+        try:
+            wait_for(refused, timeout=6.0, what="the refusal")
+            break
+        except AssertionError:
+            assert tab.view.teach_gt == 0  # never applied, told or not
+    assert refused()
     assert tab.view.teach_gt == 0 and tab.handles["teach_gt"].value == "GT 0"
     slider = next(h for h in tab.client.gui._gui_input_handle_from_uuid.values() if getattr(h, "label", "") == "Score ≥")
     client.set(slider, float("nan"))

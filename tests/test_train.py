@@ -166,7 +166,7 @@ def test_the_ignore_band_is_wired_into_training(tmp_path):
     assert counts[False] == 0 and counts[True] > 0
 
 
-def test_border_positives_are_wired_into_training(tmp_path, capsys):
+def test_border_positives_are_wired_into_training(tmp_path):
     from grasp_viz.cli import main
 
     counts = {}

@@ -242,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="also keep an exponential moving average of the weights (e.g. 0.998), saved as ema.pt")
         device_option(p)
         p.add_argument("--out", type=Path, help="output folder (default: runs/latest)")
-        p.add_argument("--resume", type=Path, help="continue from a checkpoint's weights, optimiser and step")
+        p.add_argument("--resume", type=Path, help="continue from a last.pt: its weights, optimiser, step and data stream")
         p.add_argument("--no-progress", dest="progress", action="store_false",
                        help="no progress bar: stderr then carries only warnings and errors (for logs, child processes)")
 

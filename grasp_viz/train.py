@@ -19,6 +19,7 @@ A CPU affords a few thousand iterations, not the tens of thousands SGD needs her
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -102,6 +103,13 @@ class TrainConfig:
         return AnchorConfig(size=self.anchor_size, angles=default_angles(self.k, self.anchor_offset))
 
 
+def config_dict(cfg: TrainConfig) -> dict:
+    """``cfg`` as a checkpoint records it (paths as strings)."""
+    config = {key: str(value) if isinstance(value, Path) else value for key, value in asdict(cfg).items()}
+    config["extra"] = [str(root) for root in cfg.extra]
+    return config
+
+
 def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], list[str]]:
     """``(train, val, test)``: the test fold (if any), then a validation part of the rest,
     made the same way as the folds (object-wise keeps objects whole)."""
@@ -135,25 +143,32 @@ def get_lr(cfg: TrainConfig, step: int) -> float:
     raise ValueError(f"schedule must be 'inverse' or 'cosine', not {cfg.schedule!r}")
 
 
-def batches(dataset: GraspDataset, batch_size: int, seed: int, full: int | None = None,
-            full_share: float | None = None):
-    """Endless shuffled batches; a new permutation each epoch. With ``full_share``, each batch
-    holds ``round(full_share * batch_size)`` of the first ``full`` items (the full images) and
-    the rest from the others (the crops), each pool in its own endless permutations."""
+def batch_indices(n: int, batch_size: int, seed: int, full: int | None = None, full_share: float | None = None):
+    """Endless batches of indices into ``n`` items, shuffled; a new permutation each epoch. With
+    ``full_share``, each batch holds ``round(full_share * batch_size)`` of the first ``full``
+    items (the full images) and the rest from the others (the crops), each pool in its own
+    endless permutations. Indices only, so a resumed run skips batches without loading them."""
     rng = np.random.default_rng(seed)
     if full_share is None:
         while True:
-            order = rng.permutation(len(dataset))
-            for start in range(0, len(order) - batch_size + 1, batch_size):
-                yield collate([dataset[i] for i in order[start:start + batch_size]])
+            order = rng.permutation(n)
+            for start in range(0, n - batch_size + 1, batch_size):
+                yield order[start:start + batch_size]
 
     def endless(pool: np.ndarray):
         while True:
             yield from rng.permutation(pool)
     k = round(full_share * batch_size)
-    fulls, crops = endless(np.arange(full)), endless(np.arange(full, len(dataset)))
+    fulls, crops = endless(np.arange(full)), endless(np.arange(full, n))
     while True:
-        yield collate([dataset[next(fulls)] for _ in range(k)] + [dataset[next(crops)] for _ in range(batch_size - k)])
+        yield [next(fulls) for _ in range(k)] + [next(crops) for _ in range(batch_size - k)]
+
+
+def batches(dataset: GraspDataset, batch_size: int, seed: int, full: int | None = None,
+            full_share: float | None = None, skip: int = 0):
+    """``batch_indices`` loaded and collated, after skipping the first ``skip`` batches."""
+    for indices in itertools.islice(batch_indices(len(dataset), batch_size, seed, full, full_share), skip, None):
+        yield collate([dataset[i] for i in indices])
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -221,6 +236,8 @@ def train(cfg: TrainConfig) -> Path:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{cfg.resume}: its optimizer state does not fit this run ({error})") from error
         start, history, best = resume["step"], resume.get("history", []), resume.get("best")
+        if start > cfg.iterations:
+            raise ValueError(f"{cfg.resume}: it is at step {start}, past --iterations {cfg.iterations}")
     # torch's EMA of parameters and buffers (BN statistics too): its first update copies the weights.
     ema = torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema),
                                               use_buffers=True) if cfg.ema > 0 else None
@@ -228,8 +245,7 @@ def train(cfg: TrainConfig) -> Path:
         ema.load_state_dict(resume["ema"])
 
     cfg.out.mkdir(parents=True, exist_ok=True)
-    config = {key: str(value) if isinstance(value, Path) else value for key, value in asdict(cfg).items()}
-    config["extra"] = [str(root) for root in cfg.extra]
+    config = config_dict(cfg)
     ids = {"train": train_ids, "val": val_ids, "test": test_ids}
     trained_on = sorted({image_hash(item.image) for item in train_items})  # by content, whatever the path
 
@@ -237,7 +253,8 @@ def train(cfg: TrainConfig) -> Path:
         return ValueError(f"training diverged at step {step}: {why}; stopped, {cfg.out} keeps only checkpoints "
                           "from before (a lower --lr may help)")
 
-    def save(name: str, step: int, metrics: dict, resumable: bool, weights: torch.nn.Module = net) -> Path:
+    def save(name: str, step: int, metrics: dict, resumable: bool, weights: torch.nn.Module = net,
+             augmentation: list | None = None) -> Path:
         bad = nonfinite(weights.state_dict())
         if bad:  # a step can turn the weights inf with a finite loss; keep the good checkpoint
             raise diverged(step, f"{len(bad)} weight tensors are not finite, e.g. {bad[0]}")
@@ -248,13 +265,20 @@ def train(cfg: TrainConfig) -> Path:
             checkpoint["optimizer"] = optimizer.state_dict()
             if ema is not None:
                 checkpoint["ema"] = ema.state_dict()
+            # every process's augmentation generator: --resume then draws what the run would have
+            checkpoint["augmentation"] = augmentation
         torch.save(checkpoint, path.with_suffix(".tmp"))
         os.replace(path.with_suffix(".tmp"), path)  # a crash mid-save leaves the old file
         return path
 
     data_seed = train_seed if rank == 0 else [train_seed, rank]  # each process its own batches
     dataset = GraspDataset(train_items, train=True, seed=data_seed, max_shift=cfg.max_shift, max_angle=cfg.max_angle)
-    stream = batches(dataset, cfg.batch_size, data_seed, full, cfg.full_share)
+    if resume is not None and len(resume.get("augmentation") or ()) == world:
+        dataset.rng.bit_generator.state = resume["augmentation"][rank]
+    elif resume is not None and lead:  # an older file, or another number of processes
+        print(f"{cfg.resume}: no augmentation state for {world} process(es); the resumed run draws new "
+              "augmentations, not those of an uninterrupted run", flush=True)
+    stream = batches(dataset, cfg.batch_size, data_seed, full, cfg.full_share, skip=start)
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, disable=not (cfg.progress and lead),
                desc="train", unit="it")
     model.train()
@@ -285,7 +309,10 @@ def train(cfg: TrainConfig) -> Path:
         record = {"step": step + 1, **{k: v.item() for k, v in losses.items()}, "lr": get_lr(cfg, step)}
         bar.set_postfix(loss=f"{record['loss']:.3f}", cls=f"{record['cls']:.3f}", reg=f"{record['reg']:.4f}")
         history.append(record)  # before best.pt is saved below, so its history ends at its own step
-        if lead and ((step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations):
+        checkpointed = (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.iterations
+        # a collective, so every process calls it at the same steps
+        augmentation = gather(dataset.rng.bit_generator.state, world) if checkpointed else None
+        if lead and checkpointed:
             record["val"] = validate(net, anchors, val_items)
             if ema is not None:
                 record["val_ema"] = validate(ema.module, anchors, val_items)
@@ -299,15 +326,19 @@ def train(cfg: TrainConfig) -> Path:
                 save("best.pt", step + 1, {"val_top1": record["val"]}, resumable=False)
             bar.write(f"step {step + 1}: loss {record['loss']:.3f}  val top-1 {record['val']:.3f}"
                       f"  ({record['images_per_s']:.1f} img/s)")
+            # resumable at every validation: a killed run loses at most eval_every steps
+            save("last.pt", step + 1, {"val_top1": record["val"]}, resumable=True, augmentation=augmentation)
             tic = time.perf_counter()
         if lead and cfg.log is not None:
             with open(cfg.log, "a") as log:
                 log.write(json.dumps(record) + "\n")
     if world > 1:
         distributed_end(net, world, lead)
-    last = cfg.out / "last.pt"
+    last = cfg.out / "last.pt"  # the loop's last step wrote it, unless there was no step to run
     if lead:
-        save("last.pt", cfg.iterations, {"val_top1": history[-1].get("val")}, resumable=True)
+        if start == cfg.iterations:
+            save("last.pt", start, {"val_top1": history[-1].get("val") if history else None}, resumable=True,
+                 augmentation=resume.get("augmentation"))
         if ema is not None:
             save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
     return cfg.out / "best.pt" if best is not None else last
@@ -322,6 +353,15 @@ def distributed_start(device: torch.device) -> tuple[int, int]:
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     return rank, world
+
+
+def gather(value, world: int) -> list:
+    """``[value of process 0, ..., of process world - 1]`` (a picklable value)."""
+    if world == 1:
+        return [value]
+    values = [None] * world
+    torch.distributed.all_gather_object(values, value)
+    return values
 
 
 def all_agree(flag: torch.Tensor, world: int) -> bool:

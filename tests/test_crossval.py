@@ -1,8 +1,11 @@
 import json
+from dataclasses import replace
 
 import pytest
+import torch
 
 from grasp_viz.crossval import cross_validate, report
+from grasp_viz.loss import fcgn_loss
 from grasp_viz.train import TrainConfig
 
 
@@ -32,3 +35,31 @@ def test_cross_validation_scores_the_weight_average_too(tmp_path):
     # decay ~0: the average is the last weights, so it scores exactly as the last step
     assert [r["per_image"] for r in summary["ema"]["per_fold"]] == [r["per_image"] for r in summary["last_step"]["per_fold"]]
     assert "weight average (EMA):" in report(summary)
+
+
+def test_a_second_call_scores_finished_folds_resumes_cut_ones_and_refuses_other_settings(tmp_path, monkeypatch):
+    cfg = TrainConfig(split="image", folds=5, iterations=4, batch_size=2, warmup=1, pretrained=None,
+                      val_fraction=0.2, progress=False, eval_every=2, out=tmp_path)
+    first = cross_validate(cfg, folds=[0])
+    calls = []
+
+    def dies_in_step_3(*args):  # fold 1 is cut after its step-2 checkpoint
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return fcgn_loss(*args)
+
+    monkeypatch.setattr("grasp_viz.train.fcgn_loss", dies_in_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        cross_validate(cfg, folds=[0, 1])  # fold 0 is not retrained: its 3rd loss is fold 1's
+    assert json.loads((tmp_path / "summary.json").read_text())["folds"] == [0]  # fold 0's result kept
+    monkeypatch.undo()
+    stamp = (tmp_path / "fold0" / "last.pt").stat().st_mtime_ns
+    again = cross_validate(cfg, folds=[0, 1])
+    assert (tmp_path / "fold0" / "last.pt").stat().st_mtime_ns == stamp  # scored, not retrained
+    assert again["per_fold"][0] == first["per_fold"][0] and again["folds"] == [0, 1]
+    resumed = torch.load(tmp_path / "fold1" / "last.pt", weights_only=True)
+    assert resumed["step"] == 4 and [h["step"] for h in resumed["history"]] == [1, 2, 3, 4]
+    with pytest.raises(ValueError, match=rf"^{tmp_path}/fold0/last.pt is a run with other settings "
+                                         r"\(lr 0.0003 there, 0.001 here\): give another --out$"):
+        cross_validate(replace(cfg, lr=1e-3), folds=[0])

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -6,6 +8,7 @@ from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.detector import Detector, checkpoint_dict
+from grasp_viz.loss import fcgn_loss
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.splits import image_folds, object_folds, read_object_map
@@ -63,6 +66,45 @@ def test_a_few_steps_write_a_checkpoint_that_resumes(tmp_path):
     train(cfg)
     resumed = torch.load(tmp_path / "last.pt", weights_only=True)
     assert resumed["step"] == 3 and [h["step"] for h in resumed["history"]] == [1, 2, 3]
+
+
+def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path, monkeypatch):
+    cfg = TrainConfig(iterations=4, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path / "whole",
+                      progress=False, val_fraction=0.1, ema=0.5)
+    train(cfg)
+    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
+
+    calls = []
+
+    def dies_in_step_3(*args):  # the process dies after step 2's checkpoint, as under kill -9
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return fcgn_loss(*args)
+
+    cut = replace(cfg, out=tmp_path / "cut")
+    monkeypatch.setattr("grasp_viz.train.fcgn_loss", dies_in_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        train(cut)
+    monkeypatch.undo()
+    assert torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["step"] == 2  # saved at the validation
+    train(replace(cut, resume=tmp_path / "cut" / "last.pt"))
+    resumed = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)
+    # the same batches, augmentations, lr and optimiser state: the same numbers
+    assert [h["loss"] for h in resumed["history"]] == [h["loss"] for h in whole["history"]]
+    for name, tensor in whole["state_dict"].items():
+        assert torch.equal(resumed["state_dict"][name], tensor), name
+    ema = torch.load(tmp_path / "cut" / "ema.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(ema[n], t) for n, t in torch.load(tmp_path / "whole" / "ema.pt", weights_only=True)
+               ["state_dict"].items())
+
+
+def test_resume_past_the_last_iteration_is_refused(tmp_path):
+    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path,
+                      progress=False, val_fraction=0)
+    train(cfg)
+    with pytest.raises(ValueError, match=f"^{tmp_path}/last.pt: it is at step 2, past --iterations 1$"):
+        train(replace(cfg, iterations=1, resume=tmp_path / "last.pt"))
 
 
 def test_train_seed_changes_training_but_not_the_split(tmp_path):

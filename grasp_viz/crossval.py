@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
 from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items
-from grasp_viz.detector import Detector, read_checkpoint
+from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
-from grasp_viz.train import TrainConfig, config_dict, split_ids, train
+from grasp_viz.train import TrainConfig, split_ids, train_or_resume
 
 
 def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
@@ -30,14 +29,14 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     effect of model selection on a small validation part is measured, not assumed; with
     ``cfg.ema``, a third time with the averaged weights (``summary["ema"]``). A long
     cross-validation may span days: call it again with the same settings and each fold that
-    finished is scored without training, a cut one resumes (``train_fold``); the summary is
+    finished is scored without training, a cut one resumes (``train_or_resume``); the summary is
     rewritten after every fold.
     """
     data = open_cornell(cfg.dataset)
     kept, last, ema = [], [], []
     for fold in folds if folds is not None else range(cfg.folds):
         fold_cfg = replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
-        checkpoint = train_fold(fold_cfg)
+        checkpoint = train_or_resume(fold_cfg)
         test_items = cornell_items(data, split_ids(fold_cfg, data.ids)[2])
         scored = ((kept, checkpoint), (last, fold_cfg.out / "last.pt")) + ((ema, fold_cfg.out / "ema.pt"),) * (cfg.ema > 0)
         for results, path in scored:
@@ -50,34 +49,6 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
             summary["ema"] = _summarise(ema)
         (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")  # after each fold: readable midway
     return summary
-
-
-# What a fold may change between calls without being another experiment.
-RUN_ONLY = ("out", "resume", "log", "progress", "threads", "device")
-
-
-def train_fold(cfg: TrainConfig) -> Path:
-    """Train one fold, or carry on from what an earlier call left in ``cfg.out``: a finished
-    run is scored as it is, a cut one (killed, or out of time) resumes from its ``last.pt``,
-    which training rewrites at every validation. Returns the checkpoint kept by validation.
-
-    Raises:
-        ValueError: ``cfg.out`` holds a run with other settings (naming the file and them).
-    """
-    last = cfg.out / "last.pt"
-    if not last.exists():
-        return train(cfg)
-    saved = read_checkpoint(last, resumable=True)
-    mine = config_dict(cfg)
-    differ = [f"{key} {saved['config'].get(key)!r} there, {value!r} here" for key, value in mine.items()
-              if key not in RUN_ONLY and saved["config"].get(key) != value]
-    if differ:
-        raise ValueError(f"{last} is a run with other settings ({'; '.join(differ)}): give another --out")
-    if saved["step"] < cfg.iterations:
-        print(f"fold {cfg.fold}: resuming {last} at step {saved['step']} of {cfg.iterations}", flush=True)
-        return train(replace(cfg, resume=last))
-    print(f"fold {cfg.fold}: {last} has finished its {cfg.iterations} steps: scored, not retrained", flush=True)
-    return cfg.out / "best.pt" if saved.get("best") is not None else last
 
 
 def _summarise(results: list[dict]) -> dict:

@@ -24,7 +24,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -342,6 +342,35 @@ def train(cfg: TrainConfig) -> Path:
         if ema is not None:
             save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
     return cfg.out / "best.pt" if best is not None else last
+
+
+# What a run may change between calls without being another experiment.
+RUN_ONLY = ("out", "resume", "log", "progress", "threads", "device")
+
+
+def train_or_resume(cfg: TrainConfig) -> Path:
+    """``train(cfg)``, or carry on from what an earlier call left in ``cfg.out`` (``cv`` and
+    ``tune`` call it per run): a finished run is kept as it is, a cut one (killed, or out of
+    time) resumes from its ``last.pt``, which training rewrites at every validation. Returns
+    the checkpoint kept by validation, as ``train`` does.
+
+    Raises:
+        ValueError: ``cfg.out`` holds a run with other settings (naming the file and them).
+    """
+    last = cfg.out / "last.pt"
+    if not last.exists():
+        return train(cfg)
+    saved = read_checkpoint(last, resumable=True)
+    mine = config_dict(cfg)
+    differ = [f"{key} {saved['config'].get(key)!r} there, {value!r} here" for key, value in mine.items()
+              if key not in RUN_ONLY and saved["config"].get(key) != value]
+    if differ:
+        raise ValueError(f"{last} is a run with other settings ({'; '.join(differ)}): give another --out")
+    if saved["step"] < cfg.iterations:
+        print(f"resuming {last} at step {saved['step']} of {cfg.iterations}", flush=True)
+        return train(replace(cfg, resume=last))
+    print(f"{last} has finished its {cfg.iterations} steps: kept, not retrained", flush=True)
+    return cfg.out / "best.pt" if saved.get("best") is not None else last
 
 
 def distributed_start(device: torch.device) -> tuple[int, int]:

@@ -27,7 +27,7 @@ from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items
 from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
-from grasp_viz.train import TrainConfig, split_ids, train
+from grasp_viz.train import TrainConfig, split_ids, train_or_resume
 
 # What the paper and its code suggest trying: the co-author's configs use 48 px anchors, and
 # their later ones k = 4 (docs/fcgn-reference.md, Sec. 2); the rest vary the recipe of Sec. V-A.
@@ -50,7 +50,8 @@ def tune(base: TrainConfig, only: list[str] | None = None, folds=FOLDS) -> dict:
 
     Returns ``{"attempts": {name: {"changes", "per_fold": [{"fold", "val_ids", "top1"}], "mean"}}}``,
     top-1 as fractions. A fold already run (its ``result.json`` exists) is read, not retrained,
-    so an interrupted call resumes where it stopped; give a new ``out`` for a new base recipe.
+    and a cut training resumes from its last checkpoint (``train_or_resume``), so an
+    interrupted call carries on where it stopped; give a new ``out`` for a new base recipe.
     """
     unknown = set(only or ()) - set(ATTEMPTS)
     if unknown:
@@ -83,7 +84,7 @@ def _run(cfg: TrainConfig, data, full_image: bool) -> dict:
     saved = cfg.out / "result.json"
     if saved.exists():
         return json.loads(saved.read_text())
-    train(cfg)
+    train_or_resume(cfg)  # a cut run resumes
     _, val_ids, test_ids = split_ids(cfg, data.ids)
     assert not set(val_ids) & set(test_ids), "a validation part must not touch the test fold"
     detector = Detector.load(cfg.out / "last.pt")

@@ -41,7 +41,7 @@ def test_attempts_score_validation_parts_only_and_resume(tmp_path, monkeypatch):
     def no_training(cfg):
         raise AssertionError("a fold that was run must be read back, not retrained")
 
-    monkeypatch.setattr(tune_module, "train", no_training)
+    monkeypatch.setattr(tune_module, "train_or_resume", no_training)
     assert tune(base(tmp_path), only=["k = 4 anchors", "2x iterations"], folds=(0, 1)) == summary
 
 

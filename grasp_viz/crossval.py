@@ -31,20 +31,30 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     cross-validation may span days: call it again with the same settings and each fold that
     finished is scored without training, a cut one resumes (``train_or_resume``); the summary is
     rewritten after every fold.
+
+    The last step is also scored on the fold's own training images of ``cfg.dataset`` (not the
+    crops or extra roots): ``summary["last_step"]["fit"]``. A model that misses as many of the
+    images it trained on as of its test fold underfits; one that gets them all and misses test
+    images overfits.
     """
     data = open_cornell(cfg.dataset)
-    kept, last, ema = [], [], []
+    kept, last, ema, fit = [], [], [], []
     for fold in folds if folds is not None else range(cfg.folds):
         fold_cfg = replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
         checkpoint = train_or_resume(fold_cfg)
-        test_items = cornell_items(data, split_ids(fold_cfg, data.ids)[2])
+        train_ids, _, test_ids = split_ids(fold_cfg, data.ids)
+        test_items = cornell_items(data, test_ids)
         scored = ((kept, checkpoint), (last, fold_cfg.out / "last.pt")) + ((ema, fold_cfg.out / "ema.pt"),) * (cfg.ema > 0)
         for results, path in scored:
             results.append({**evaluate_items(Detector.load(path), test_items).to_json(), "fold": fold})
+        fit.append(evaluate_items(Detector.load(fold_cfg.out / "last.pt"), cornell_items(data, train_ids)).accuracy)
         print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * kept[-1]['accuracy']:.1f} % "
               f"(last step: {100 * last[-1]['accuracy']:.1f} %"
-              + (f", EMA: {100 * ema[-1]['accuracy']:.1f} %)" if ema else ")"), flush=True)
-        summary = {"split": cfg.split, **_summarise(kept), "last_step": _summarise(last)}
+              + (f", EMA: {100 * ema[-1]['accuracy']:.1f} %" if ema else "")
+              + f"; last step on its {len(train_ids)} training images: {100 * fit[-1]:.1f} %)", flush=True)
+        summary = {"split": cfg.split, **_summarise(kept),
+                   "last_step": {**_summarise(last), "fit": {"per_fold": fit, "mean": float(np.mean(fit)),
+                                                           "std": float(np.std(fit))}}}
         if ema:
             summary["ema"] = _summarise(ema)
         (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")  # after each fold: readable midway
@@ -71,4 +81,7 @@ def report(summary: dict) -> str:
         lines += [f"{title}:",
                   f"  Table I  (angle < 30 deg), Jaccard >  {row(part, 'table_i_jaccard_at_30deg')}",
                   f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}"]
+    fit = summary["last_step"]["fit"]
+    lines.append(f"last step on its own training images: top-1 {100 * fit['mean']:.1f} ± {100 * fit['std']:.1f} "
+                 f"(per fold {', '.join(f'{100 * f:.1f}' for f in fit['per_fold'])})")
     return "\n".join(lines)

@@ -4,9 +4,14 @@ from dataclasses import replace
 import pytest
 import torch
 
+from grasp_viz.cornell import open_cornell
 from grasp_viz.crossval import cross_validate, report
+from grasp_viz.data import cornell_items
+from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
+from grasp_viz.evaluate import evaluate_items
 from grasp_viz.loss import fcgn_loss
-from grasp_viz.train import TrainConfig
+from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.train import TrainConfig, split_ids
 
 
 def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
@@ -26,6 +31,24 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
     last = summary["last_step"]
     assert last["folds"] == [0, 3] and [r["per_image"] for r in last["per_fold"]] == [
         r["per_image"] for r in summary["per_fold"]]
+
+
+def test_the_fit_is_each_last_step_on_its_own_training_images(tmp_path):
+    # from the shipped weights with lr ~0, so that the scores are not all 0 as from random weights
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1, init=DEFAULT_CHECKPOINT,
+                      lr=1e-12, val_fraction=0, progress=False, eval_every=10, out=tmp_path)
+    summary = cross_validate(cfg, folds=[0, 3])
+    last, data, scores = summary["last_step"], open_cornell(DEMO_ROOT), []
+    for fold, fit in zip([0, 3], last["fit"]["per_fold"]):
+        train_ids, _, test_ids = split_ids(replace(cfg, fold=fold), data.ids)
+        assert len(train_ids) == 24 and not set(train_ids) & set(test_ids)
+        detector = Detector.load(tmp_path / f"fold{fold}" / "last.pt")
+        assert fit == evaluate_items(detector, cornell_items(data, train_ids)).accuracy
+        scores += [fit, evaluate_items(detector, cornell_items(data, test_ids)).accuracy]
+    assert 0 < min(scores) and len(set(scores)) > 1  # scores that tell the images apart
+    assert last["fit"]["mean"] == pytest.approx(sum(last["fit"]["per_fold"]) / 2)
+    assert (f"last step on its own training images: top-1 {100 * last['fit']['mean']:.1f} ± "
+            f"{100 * last['fit']['std']:.1f} (per fold") in report(summary)
 
 
 def test_cross_validation_scores_the_weight_average_too(tmp_path):

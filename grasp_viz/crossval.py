@@ -45,9 +45,10 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
         train_ids, _, test_ids = split_ids(fold_cfg, data.ids)
         test_items = cornell_items(data, test_ids)
         scored = ((kept, checkpoint), (last, fold_cfg.out / "last.pt")) + ((ema, fold_cfg.out / "ema.pt"),) * (cfg.ema > 0)
+        detectors = {path: Detector.load(path) for _, path in scored}  # best.pt may be last.pt: load it once
         for results, path in scored:
-            results.append({**evaluate_items(Detector.load(path), test_items).to_json(), "fold": fold})
-        fit.append(evaluate_items(Detector.load(fold_cfg.out / "last.pt"), cornell_items(data, train_ids)).accuracy)
+            results.append({**evaluate_items(detectors[path], test_items).to_json(), "fold": fold})
+        fit.append(evaluate_items(detectors[fold_cfg.out / "last.pt"], cornell_items(data, train_ids)).accuracy)
         print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * kept[-1]['accuracy']:.1f} % "
               f"(last step: {100 * last[-1]['accuracy']:.1f} %"
               + (f", EMA: {100 * ema[-1]['accuracy']:.1f} %" if ema else "")

@@ -236,8 +236,8 @@ def train(cfg: TrainConfig) -> Path:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{cfg.resume}: its optimizer state does not fit this run ({error})") from error
         start, history, best = resume["step"], resume.get("history", []), resume.get("best")
-        if start > cfg.iterations:
-            raise ValueError(f"{cfg.resume}: it is at step {start}, past --iterations {cfg.iterations}")
+        if start >= cfg.iterations:
+            raise ValueError(f"{cfg.resume}: it is at step {start}; --iterations {cfg.iterations} leaves nothing to train")
     # torch's EMA of parameters and buffers (BN statistics too): its first update copies the weights.
     ema = torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema),
                                               use_buffers=True) if cfg.ema > 0 else None
@@ -334,14 +334,9 @@ def train(cfg: TrainConfig) -> Path:
                 log.write(json.dumps(record) + "\n")
     if world > 1:
         distributed_end(net, world, lead)
-    last = cfg.out / "last.pt"  # the loop's last step wrote it, unless there was no step to run
-    if lead:
-        if start == cfg.iterations:
-            save("last.pt", start, {"val_top1": history[-1].get("val") if history else None}, resumable=True,
-                 augmentation=resume.get("augmentation"))
-        if ema is not None:
-            save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
-    return cfg.out / "best.pt" if best is not None else last
+    if lead and ema is not None:  # last.pt: the loop's last step wrote it
+        save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
+    return cfg.out / "best.pt" if best is not None else cfg.out / "last.pt"
 
 
 # What a run may change between calls without being another experiment.

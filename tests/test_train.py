@@ -99,12 +99,14 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path, m
                ["state_dict"].items())
 
 
-def test_resume_past_the_last_iteration_is_refused(tmp_path):
+def test_resume_with_nothing_left_to_train_is_refused(tmp_path):
     cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path,
                       progress=False, val_fraction=0)
     train(cfg)
-    with pytest.raises(ValueError, match=f"^{tmp_path}/last.pt: it is at step 2, past --iterations 1$"):
-        train(replace(cfg, iterations=1, resume=tmp_path / "last.pt"))
+    for iterations in (1, 2):
+        with pytest.raises(ValueError, match=f"^{tmp_path}/last.pt: it is at step 2; --iterations {iterations} "
+                                             "leaves nothing to train$"):
+            train(replace(cfg, iterations=iterations, resume=tmp_path / "last.pt"))
 
 
 def test_train_seed_changes_training_but_not_the_split(tmp_path):

@@ -726,18 +726,8 @@ def test_values_that_no_control_offers_are_refused(labelled, told):
     wait_for(lambda: len(app.tabs) == 1 and next(iter(app.tabs.values())).shown, what="the tab")
     (tab,) = app.tabs.values()
     tab.view.teach = True
-    # A render in progress may put the dropdown back to a valid value before the callback reads
-    # it (viser stores the client's value first): then nothing is applied and nothing told, and
-    # the next send is a change again. Under a loaded CI machine that happened once in 497 tests.
-    refused = lambda: any(t == "Refused" and "GT -99" in body for _, t, body, _ in told)  # noqa: E731
-    for _ in range(10):
-        client.set(tab.handles["teach_gt"], "GT -99")
-        try:
-            wait_for(refused, timeout=6.0, what="the refusal")
-            break
-        except AssertionError:
-            assert tab.view.teach_gt == 0  # never applied, told or not
-    assert refused()
+    client.set(tab.handles["teach_gt"], "GT -99")
+    wait_for(lambda: any(t == "Refused" and "GT -99" in body for _, t, body, _ in told), what="the refusal")
     assert tab.view.teach_gt == 0 and tab.handles["teach_gt"].value == "GT 0"
     slider = next(h for h in tab.client.gui._gui_input_handle_from_uuid.values() if getattr(h, "label", "") == "Score ≥")
     client.set(slider, float("nan"))
@@ -747,6 +737,33 @@ def test_values_that_no_control_offers_are_refused(labelled, told):
     assert tab.view.score_threshold == pytest.approx(0.3)
     app.browse.step(tab.client.client_id, 1)
     wait_for(lambda: tab.shown[0] == "pcd0001", what="the tab still renders")
+    client.close()
+
+
+def test_a_render_between_a_value_and_its_callback_leaves_the_value_to_the_callback(labelled, told):
+    # viser stores a client's value before it runs the callback in a thread pool: a render in
+    # that gap once put the dropdown back to the view's value, and the callback then saw no
+    # change -- a refusal never told (seen once in CI under load). Here the gap is held open:
+    # the callback waits for the tab's control lock while the test holds it.
+    app, _ = labelled
+    client = RawTab(app).open()
+    wait_for(lambda: len(app.tabs) == 1 and next(iter(app.tabs.values())).shown, what="the tab")
+    (tab,) = app.tabs.values()
+    teach = next(p for p in app.panels if p.tab == "Teach")
+    draws, draw = [0], teach.draw
+    teach.draw = lambda *a: (draw(*a), draws.__setitem__(0, draws[0] + 1))
+    handle = tab.handles["teach_gt"]
+    with tab.controls:  # the callback waits here, after viser stored the value
+        client.set(handle, "GT -99")
+        wait_for(lambda: handle.value == "GT -99", what="viser storing the value")
+        before = draws[0]
+        app.mark(tab.id)
+        # (a write by the server runs the callbacks in its own thread: a render that wrote
+        # would wait here for the lock, with the value already put back)
+        wait_for(lambda: draws[0] > before or handle.value != "GT -99", what="a render in the gap")
+        assert handle.value == "GT -99"  # the render left the client's value to its callback
+    wait_for(lambda: any(t == "Refused" and "GT -99" in body for _, t, body, _ in told), what="the refusal")
+    assert tab.view.teach_gt == 0 and handle.value == "GT 0"
     client.close()
 
 

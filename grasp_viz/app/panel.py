@@ -40,9 +40,19 @@ class Tab:
     # One control change at a time: its value is read and applied under it, so that a slow
     # one cannot land after a later one (the last value always wins).
     controls: threading.RLock = field(default_factory=threading.RLock)
+    put: dict = field(default_factory=dict)  # control name -> the view's value a render last showed on it
 
     def __post_init__(self):
         self.overlays = Overlays(self.client.scene)
+
+    def show(self, name: str, value) -> None:
+        """Show the view's ``value`` on control ``name`` when it differs from the value last shown
+        there -- not whenever the control differs. viser stores a client's value before its
+        callback runs (in a thread pool); a render in between that wrote the older view's value
+        back would swallow the change, or a refusal of it."""
+        if self.put.get(name, self.handles[name].value) != value:
+            self.handles[name].value = value
+        self.put[name] = value
 
     @property
     def id(self) -> int:

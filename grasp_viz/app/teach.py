@@ -60,9 +60,9 @@ class TeachPanel(Panel):
         gts = warp_grasps(entry.pos, matrix) if entry.pos is not None else np.zeros((0, 5))
         names = tuple(f"GT {i}" for i in range(len(gts))) or ("GT 0",)
         if h["teach_gt"].options != names:
-            h["teach_gt"].options = names
-        if names[min(view.teach_gt, len(names) - 1)] != h["teach_gt"].value:
-            h["teach_gt"].value = names[min(view.teach_gt, len(names) - 1)]
+            h["teach_gt"].options = names  # viser may move the value: reconcile with the control
+            tab.put.pop("teach_gt", None)
+        tab.show("teach_gt", names[min(view.teach_gt, len(names) - 1)])
         layers = {name: np.zeros((0, 5)) for name in TEACH}
         if view.tab != "Teach":  # the matching and mining below are not free: only on demand
             h["teach_text"].content = ""

@@ -230,6 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="share of each batch taken from the full images rather than the --crops (default: by count)")
         p.add_argument("--border-positives", type=float, metavar="DEG",
                        help="a GT this close to its angle bin's border is also positive for the next bin (not the paper's)")
+        p.add_argument("--cell-positives", type=float, metavar="PX",
+                       help="a GT centre this close to its cell's border is also positive for the cell across it (not the paper's)")
         p.add_argument("--ignore-correct", action="store_true", default=None,
                        help="mine no hard negative whose decoded box passes the metric (not the paper's)")
         p.add_argument("--anchor-offset", type=float, metavar="DEG",

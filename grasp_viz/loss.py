@@ -22,12 +22,13 @@ ALPHA = 10.0  # weight of the regression term (the paper's alpha)
 NEG_POS_RATIO = 3  # hard negatives kept per positive (the paper's 3N)
 
 
-def targets(gts: list[torch.Tensor], grid: tuple[int, int], config: AnchorConfig, near: float = 0.0):
+def targets(gts: list[torch.Tensor], grid: tuple[int, int], config: AnchorConfig, near: float = 0.0,
+            near_px: float = 0.0):
     """Matches and regression targets for a batch.
 
     Args:
         gts: B tensors ``(G_b, 5)`` of ground-truth grasps in input pixels.
-        near: extra positives near bin borders (``matching.match``).
+        near, near_px: extra positives near bin and cell borders (``matching.match``).
     Returns:
         ``matches (B, A)`` int64 GT index or ``UNMATCHED``, and ``deltas (B, A, 5)`` float32
         offsets of the matched GT (zeros at negatives).
@@ -35,7 +36,7 @@ def targets(gts: list[torch.Tensor], grid: tuple[int, int], config: AnchorConfig
     anchors = config.anchors(grid)  # (A, 5)
     all_matches, all_deltas = [], []
     for g in gts:
-        m = match(g, grid, config, near)
+        m = match(g, grid, config, near, near_px)
         deltas = torch.zeros(len(anchors), 5)
         pos = m != UNMATCHED
         deltas[pos] = encode(anchors[pos], torch.as_tensor(g, dtype=torch.float32)[m[pos]], config.k)

@@ -15,8 +15,11 @@ nobody labelled).
 Extra positives (``near`` > 0, not the paper's): a GT within ``near`` degrees of its bin's border
 is also positive for the anchor across that border, in the same cell. 52 % of folder 01's GTs
 lie within 10 deg of 0 or 90, the borders of the paper's k = 6 bins, so the commonest grasps
-were a positive on one anchor and a hard negative on its twin. Such a second match never takes
-an anchor from a GT whose own bin it is.
+were a positive on one anchor and a hard negative on its twin. Likewise (``near_px`` > 0) a GT
+centre within ``near_px`` pixels of its cell's border also matches the anchor of its bin in the
+cell across that border (the diagonal cell too, near a corner): the neighbour cell's anchor sees
+nearly the same pixels and, regressed by 10-25 px, the same grasp. A second match never takes an
+anchor from a GT whose own anchor it is.
 """
 
 from __future__ import annotations
@@ -46,13 +49,16 @@ def assign(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig) -> to
     return torch.where(inside, anchor, torch.full_like(anchor, UNMATCHED))
 
 
-def match(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig, near: float = 0.0) -> torch.Tensor:
+def match(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig, near: float = 0.0,
+          near_px: float = 0.0) -> torch.Tensor:
     """Per anchor, the index of the GT it is positive for.
 
     Args:
         gts: ``(G, 5)`` ground-truth grasps in input pixels.
         grid: ``(H, W)`` feature-map size.
         near: degrees; a GT that close to its bin's border also matches the neighbouring bin.
+        near_px: pixels; a GT centre that close to its cell's border also matches the
+            neighbouring cell's anchor of its bin.
     Returns:
         ``(H * W * k,)`` int64: a GT index, or ``UNMATCHED`` for negatives.
     """
@@ -63,20 +69,35 @@ def match(gts: torch.Tensor, grid: tuple[int, int], config: AnchorConfig, near: 
     gt = torch.nonzero(anchor != UNMATCHED).squeeze(1)  # (P,)
     if len(gt) == 0:
         return matches
-    anchor = anchor[gt]
-    second = torch.zeros_like(anchor, dtype=torch.bool)
+    own = anchor[gt]
+    pairs = [(gt, own)]  # (GT, anchor) candidates: own anchors first, then second matches
     if near > 0:
         # The anchor across the nearer border is the second nearest in angle: 180/k - d away
         # when the own anchor is d away, and the border is 90/k - d away.
         diff = angle_difference(gts[gt, 4:5], torch.tensor(config.angles)[None, :])  # (P, k)
-        own = (anchor % config.k)[:, None]
-        other = diff.scatter(1, own, torch.inf).argmin(dim=1)  # (P,)
-        close = 90.0 / config.k - diff.gather(1, own)[:, 0] < near
-        extra = anchor[close] - own[close, 0] + other[close]
-        gt, anchor = torch.cat([gt, gt[close]]), torch.cat([anchor, extra])
-        second = torch.cat([second, torch.ones_like(extra, dtype=torch.bool)])
+        bin_ = (own % config.k)[:, None]
+        other = diff.scatter(1, bin_, torch.inf).argmin(dim=1)  # (P,)
+        close = 90.0 / config.k - diff.gather(1, bin_)[:, 0] < near
+        pairs.append((gt[close], own[close] - bin_[close, 0] + other[close]))
+    if near_px > 0:
+        # Cell col covers (stride * col, stride * (col + 1)] (the ceil rule): step -1 / +1 when
+        # the centre is within near_px of its left / right border, likewise for rows.
+        h, w = grid
+        cell, bin_ = own // config.k, own % config.k
+        row, col = cell // w, cell % w
+        steps = []
+        for index, xy in ((col, gts[gt, 0]), (row, gts[gt, 1])):
+            lo, hi = xy - config.stride * index, config.stride * (index + 1) - xy
+            steps.append(torch.where(lo < near_px, -1, torch.where(hi < near_px, 1, 0)))
+        dc, dr = steps
+        for c, r, moved in ((col + dc, row, dc != 0), (col, row + dr, dr != 0),
+                            (col + dc, row + dr, (dc != 0) & (dr != 0))):  # across x, across y, the corner
+            ok = moved & (c >= 0) & (c < w) & (r >= 0) & (r < h)
+            pairs.append((gt[ok], ((r * w + c) * config.k + bin_)[ok]))
+    second = torch.cat([torch.full((len(g),), i > 0) for i, (g, _) in enumerate(pairs)])
+    gt, anchor = torch.cat([g for g, _ in pairs]), torch.cat([a for _, a in pairs])
     dist = (gts[gt, :2] - anchors[anchor, :2]).pow(2).sum(1)
-    # Nearest centre first, own bins before second matches, then group by anchor (all sorts
+    # Nearest centre first, own anchors before second matches, then group by anchor (all sorts
     # stable): the first GT of each anchor's group wins.
     order = torch.argsort(dist, stable=True)
     order = order[torch.argsort(second[order].long(), stable=True)]

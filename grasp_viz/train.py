@@ -73,6 +73,7 @@ class TrainConfig:
     # Also match a GT this many degrees from its bin's border to the anchor across it (matching.match;
     # not the paper's, which has one positive per GT).
     border_positives: float = 0.0
+    cell_positives: float = 0.0  # px: likewise a GT centre this close to its cell's border, for the cell across it
     ignore_correct: bool = False  # mine no negative whose decoded box passes the metric (loss.not_wrong; not the paper's)
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
@@ -291,7 +292,7 @@ def train(cfg: TrainConfig) -> Path:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
             outputs = model(images.to(device).contiguous(memory_format=torch.channels_last))
         outputs = {key: value.float() if torch.is_tensor(value) else value for key, value in outputs.items()}
-        matches, deltas = targets(gts, outputs["grid"], anchors, cfg.border_positives)  # the matching runs on the CPU
+        matches, deltas = targets(gts, outputs["grid"], anchors, cfg.border_positives, cfg.cell_positives)  # the matching runs on the CPU
         matches, deltas = matches.to(device), deltas.to(device)
         ignore = None
         if cfg.ignore_correct:  # checked among the 2 x 3N hardest: where the mining looks
@@ -356,9 +357,10 @@ def train_or_resume(cfg: TrainConfig) -> Path:
     if not last.exists():
         return train(cfg)
     saved = read_checkpoint(last, resumable=True)
-    mine = config_dict(cfg)
-    differ = [f"{key} {saved['config'].get(key)!r} there, {value!r} here" for key, value in mine.items()
-              if key not in RUN_ONLY and saved["config"].get(key) != value]
+    # A run saved before an option existed ran with its default (the paper's behaviour).
+    there = {**config_dict(TrainConfig()), **saved["config"]}
+    differ = [f"{key} {there[key]!r} there, {value!r} here" for key, value in config_dict(cfg).items()
+              if key not in RUN_ONLY and there[key] != value]
     if differ:
         raise ValueError(f"{last} is a run with other settings ({'; '.join(differ)}): give another --out")
     if saved["step"] < cfg.iterations:

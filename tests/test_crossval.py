@@ -86,3 +86,10 @@ def test_a_second_call_scores_finished_folds_resumes_cut_ones_and_refuses_other_
     with pytest.raises(ValueError, match=rf"^{tmp_path}/fold0/last.pt is a run with other settings "
                                          r"\(lr 0.0003 there, 0.001 here\): give another --out$"):
         cross_validate(replace(cfg, lr=1e-3), folds=[0])
+    # a run saved before an option existed is that option's default run: kept, not refused
+    old = torch.load(tmp_path / "fold0" / "last.pt", weights_only=True)
+    del old["config"]["cell_positives"]
+    torch.save(old, tmp_path / "fold0" / "last.pt")
+    assert cross_validate(cfg, folds=[0])["per_fold"][0] == first["per_fold"][0]
+    with pytest.raises(ValueError, match=r"\(cell_positives 0.0 there, 4.0 here\)"):
+        cross_validate(replace(cfg, cell_positives=4.0), folds=[0])

@@ -169,3 +169,30 @@ def test_a_gt_exactly_on_a_border_gets_both_anchors_and_own_bins_win_over_second
     gts = torch.tensor([[100.0, 100, 40, 20, -14], [111.0, 111, 40, 20, 1]])
     assert positives(match(gts, GRID, CONFIG, near=5)) == {anchor_index(3, 3, -15): 0, anchor_index(3, 3, 15): 1}
     assert positives(match(gts[1:], GRID, CONFIG, near=5)) == {anchor_index(3, 3, 15): 0, anchor_index(3, 3, -15): 0}
+
+
+def test_a_centre_near_a_cell_border_also_matches_the_neighbour_cells_anchor_of_its_bin():
+    # Cell (row 3, col 3) covers x, y in (96, 128]. (99, 112): 3 px from its left border -> also
+    # col 2; (126, 126): 2 px from the right and bottom borders -> also col 4, row 4 and the
+    # corner (4, 4); (112, 112) is 16 px from every border; (2, 100) is in col 0: no col -1.
+    gts = torch.tensor([[99.0, 112, 40, 20, 20], [126.0, 126, 40, 20, -50],
+                        [112.0, 240, 40, 20, 80], [2.0, 100, 40, 20, 10]])
+    assert positives(match(gts, GRID, CONFIG)) == {
+        anchor_index(3, 3, 15): 0, anchor_index(3, 3, -45): 1, anchor_index(7, 3, 75): 2, anchor_index(3, 0, 15): 3}
+    assert positives(match(gts, GRID, CONFIG, near_px=4)) == {
+        anchor_index(3, 3, 15): 0, anchor_index(3, 2, 15): 0,
+        anchor_index(3, 3, -45): 1, anchor_index(3, 4, -45): 1, anchor_index(4, 3, -45): 1, anchor_index(4, 4, -45): 1,
+        anchor_index(7, 3, 75): 2,
+        anchor_index(3, 0, 15): 3}
+    # 3 px is not within 2: GT 0 keeps one anchor; GT 1 (2 px) too, as "within" is strict
+    assert positives(match(gts, GRID, CONFIG, near_px=2)) == positives(match(gts, GRID, CONFIG))
+
+
+def test_a_neighbour_cells_own_gt_wins_over_a_second_match_from_across_the_border():
+    # GT 0 sits in col 2, 1 px from its right border, 17 px from col 3's centre (112, 112);
+    # GT 1 is col 3's own (x = 128 is col 3 by the ceil rule), 17.9 px from it: own wins.
+    gts = torch.tensor([[95.0, 112, 40, 20, 20], [128.0, 120, 40, 20, 20]])
+    m = positives(match(gts, GRID, CONFIG, near_px=4))
+    assert m[anchor_index(3, 2, 15)] == 0 and m[anchor_index(3, 3, 15)] == 1
+    assert m[anchor_index(3, 4, 15)] == 1  # GT 1 is also on col 3's right border
+    assert len(m) == 3

@@ -210,19 +210,22 @@ def test_the_ignore_band_is_wired_into_training(tmp_path):
     assert counts[False] == 0 and counts[True] > 0
 
 
-def test_border_positives_are_wired_into_training(tmp_path):
+# 15 deg = 90/k: every GT but one exactly at an anchor's angle gets a second anchor (at most 1
+# more); 16 px = half a cell: every centre inside the grid's edge gets 1 to 3 more.
+@pytest.mark.parametrize("option, near, most", [("border_positives", 15, 2), ("cell_positives", 16, 4)])
+def test_extra_positives_are_wired_into_training(option, near, most, tmp_path):
     from grasp_viz.cli import main
 
     counts = {}
-    for near in (0, 15):  # 15 = 90/k: every GT but one exactly at an anchor's angle gets a second anchor
+    for value in (0, near):
         assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
-                     "--val-fraction", "0", "--no-progress", "--border-positives", str(near),
-                     "--out", str(tmp_path / str(near))]) == 0
-        last = torch.load(tmp_path / str(near) / "last.pt", weights_only=True)
-        assert last["config"]["border_positives"] == near
-        counts[near] = sum(h["positives"] for h in last["history"])
-    # the same batches (same seed): more positives, at most twice as many
-    assert counts[0] < counts[15] <= 2 * counts[0]
+                     "--val-fraction", "0", "--no-progress", "--" + option.replace("_", "-"), str(value),
+                     "--out", str(tmp_path / str(value))]) == 0
+        last = torch.load(tmp_path / str(value) / "last.pt", weights_only=True)
+        assert last["config"][option] == value
+        counts[value] = sum(h["positives"] for h in last["history"])
+    # the same batches (same seed): more positives, at most `most` times as many
+    assert counts[0] < counts[near] <= most * counts[0]
 
 
 def test_batches_take_the_chosen_share_of_full_images():

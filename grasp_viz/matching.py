@@ -17,9 +17,10 @@ is also positive for the anchor across that border, in the same cell. 52 % of fo
 lie within 10 deg of 0 or 90, the borders of the paper's k = 6 bins, so the commonest grasps
 were a positive on one anchor and a hard negative on its twin. Likewise (``near_px`` > 0) a GT
 centre within ``near_px`` pixels of its cell's border also matches the anchor of its bin in the
-cell across that border (the diagonal cell too, near a corner): the neighbour cell's anchor sees
-nearly the same pixels and, regressed by 10-25 px, the same grasp. A second match never takes an
-anchor from a GT whose own anchor it is.
+cell across that border (the diagonal cell too, near a corner): a centre d px from the border
+is 16 + d px from that anchor's centre and 16 - d from its own (stride 32), so both see nearly
+the same pixels, and the paper's mining would train the one as a hard negative of the other.
+A second match never takes an anchor from a GT whose own anchor it is.
 """
 
 from __future__ import annotations

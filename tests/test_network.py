@@ -185,4 +185,4 @@ def test_the_fused_inference_copy_gives_the_same_outputs_without_batch_norms(bac
         a, b = model(x), fast(x)
     assert a["grid"] == b["grid"] == (3, 4)
     for key in ("deltas", "logits"):
-        torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(b[key], a[key], rtol=1e-3, atol=1e-3)  # float32 sums in another order: 2e-4 seen through resnet50

@@ -5,6 +5,7 @@ import json
 import os
 import re
 import signal
+import site
 import socket
 import subprocess
 import sys
@@ -32,6 +33,11 @@ def installed(tmp_path_factory):
     venv = tmp_path_factory.mktemp("venv")
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True,
                    timeout=300)  # without its own pip and setuptools: those of this Python, as torch needs
+    # Run from a venv, "system" site-packages are the base interpreter's, not this venv's (where
+    # torch is): list this Python's own site-packages too. Plain paths: their .pth files (the
+    # checkout's editable install) are not run, so the checkout stays out of sight.
+    (inner,) = (venv / "lib").glob("python*/site-packages")
+    (inner / "outer.pth").write_text("\n".join(site.getsitepackages()) + "\n")
     subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", "--no-index", str(wheel)],
                    check=True, capture_output=True, timeout=600)
     return venv / "bin", wheel

@@ -232,3 +232,34 @@ def test_the_header_and_the_selection_lead_the_panel_and_only_essentials_are_ope
         wait_for(lambda: tab.view.tab == "Teach", what="the Teach tab")
         assert page.get_by_text("Click a rectangle to see its details").first.is_visible()  # on every tab
         page.get_by_text("Jump to id").first.wait_for(state="hidden", timeout=10000)  # Browse's folders go
+
+
+def test_a_render_writes_a_control_only_for_a_new_view_value_the_control_lacks():
+    from types import SimpleNamespace
+
+    from grasp_viz.app.panel import Tab
+
+    class Control:  # counts the server's writes, each of which would rerun the callbacks
+        def __init__(self, value):
+            self._value, self.writes = value, 0
+
+        @property
+        def value(self):
+            return self._value
+
+        @value.setter
+        def value(self, value):
+            self._value, self.writes = value, self.writes + 1
+
+    tab = Tab(SimpleNamespace(scene=None))
+    tab.handles["gt"] = control = Control("GT 0")
+    tab.show("gt", "GT 0")
+    assert control.writes == 0  # already shown
+    control._value = "GT -99"  # a client's value, its callback not yet run
+    tab.show("gt", "GT 0")  # a render of the view as it was
+    assert control.value == "GT -99" and control.writes == 0  # left to the callback
+    control._value = "GT 2"  # a client's valid choice, applied to the view
+    tab.show("gt", "GT 2")
+    assert control.writes == 0  # the control already holds it
+    tab.show("gt", "GT 3")  # the view moved (a click on a label)
+    assert control.value == "GT 3" and control.writes == 1

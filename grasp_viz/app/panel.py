@@ -49,9 +49,11 @@ class Tab:
         """Show the view's ``value`` on control ``name`` when it differs from the value last shown
         there -- not whenever the control differs. viser stores a client's value before its
         callback runs (in a thread pool); a render in between that wrote the older view's value
-        back would swallow the change, or a refusal of it."""
-        if self.put.get(name, self.handles[name].value) != value:
-            self.handles[name].value = value
+        back would swallow the change, or a refusal of it. A control that already holds the
+        value is not written (a server-side write runs the control's callbacks again)."""
+        handle = self.handles[name]
+        if self.put.get(name, handle.value) != value and handle.value != value:
+            handle.value = value
         self.put[name] = value
 
     @property

@@ -26,7 +26,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from grasp_viz.geometry import corners_to_grasps, grasps_to_corners
+from grasp_viz.geometry import corners_to_grasps, grasps_to_corners, normalize_angle
 
 OUT_SIZE = 320  # the paper's network input, 320 x 320
 MAX_SHIFT = 50.0  # px on each axis (Sec. V-A)
@@ -106,8 +106,10 @@ def warp_grasps(grasps, matrix: np.ndarray) -> np.ndarray:
     centre moves, w and h scale, theta turns with the rotation and flips mirror it.
     Returns ``(N, 5)`` float64.
     """
-    corners = grasps_to_corners(np.asarray(grasps, dtype=np.float64).reshape(-1, 5))  # (N, 4, 2)
-    moved = corners @ matrix[:, :2].T + matrix[:, 2]  # (N, 4, 2)
+    grasps = np.asarray(grasps, dtype=np.float64).reshape(-1, 5)
+    if np.array_equal(matrix[:, :2], np.eye(2)):  # a translation (the centre crop) moves centres only
+        return np.column_stack([grasps[:, :2] + matrix[:, 2], np.abs(grasps[:, 2:4]), normalize_angle(grasps[:, 4])])
+    moved = grasps_to_corners(grasps) @ matrix[:, :2].T + matrix[:, 2]  # (N, 4, 2)
     return corners_to_grasps(moved)
 
 

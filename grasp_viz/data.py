@@ -38,9 +38,13 @@ def image_hash(image: np.ndarray) -> str:
     return hashlib.sha1(str(image.shape).encode() + np.ascontiguousarray(image).tobytes()).hexdigest()[:16]
 
 
-def to_tensor(image: np.ndarray) -> torch.Tensor:
-    """``(H, W, 3)`` uint8 -> ``(3, H, W)`` float32 in [0, 1], the network's input."""
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """``(..., H, W, 3)`` uint8 -> ``(..., 3, H, W)`` float32 in [0, 1], the network's input.
+
+    The result keeps the bytes' order: a batch ``(B, H, W, 3)`` comes out channels-last, the
+    layout ``Detector`` runs in, with no copy to convert it.
+    """
+    return torch.from_numpy(np.ascontiguousarray(images)).movedim(-1, -3).float().div_(255)
 
 
 class GraspDataset(torch.utils.data.Dataset):

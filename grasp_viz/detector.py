@@ -197,8 +197,8 @@ class Detector:
         views = tta_views((h, w))[:8 if self.tta else 1]
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
         # The first is the identity: the plain input, not resampled.
-        batch = torch.stack([to_tensor(net_input)] + [
-            to_tensor(cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST)) for view in views[1:]])
+        batch = to_tensor(np.stack([net_input] + [
+            cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST) for view in views[1:]]))
         conv = next(p for p in self.net.parameters() if p.ndim == 4)  # the input follows the weights' layout
         layout = torch.channels_last if conv.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
         outputs = self.net(batch.to(conv.device).contiguous(memory_format=layout))

@@ -249,11 +249,17 @@ class FCGN(nn.Module):
         # A 1-channel batch would broadcast against the 3-channel mean and run silently.
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
-        features = self.backbone((images - self.mean) / self.std)  # (B, C, H', W')
+        # (x - mean) / std as one multiply-add: one pass over the input instead of two.
+        features = self.backbone(torch.addcmul(-self.mean / self.std, images, 1 / self.std))  # (B, C, H', W')
         h, w = features.shape[-2:]
+        # The sibling heads run as one convolution over their stacked filters: the same function
+        # in one call, cheaper on a CPU than two (bench figure 1d).
+        heads = nn.functional.conv2d(features, torch.cat([self.reg_head.weight, self.cls_head.weight]),
+                                     torch.cat([self.reg_head.bias, self.cls_head.bias]), padding=1)
+        deltas, logits = heads.split([5 * self.k, 2 * self.k], dim=1)
         return {
-            "deltas": flatten_anchors(self.reg_head(features), self.k),  # (B, H'*W'*k, 5)
-            "logits": flatten_anchors(self.cls_head(features), self.k),  # (B, H'*W'*k, 2)
+            "deltas": flatten_anchors(deltas, self.k),  # (B, H'*W'*k, 5)
+            "logits": flatten_anchors(logits, self.k),  # (B, H'*W'*k, 2)
             "grid": (h, w),
         }
 

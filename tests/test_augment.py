@@ -19,7 +19,7 @@ from grasp_viz.augment import (
     warp_grasps,
     warp_image,
 )
-from grasp_viz.geometry import angle_difference, grasps_to_corners
+from grasp_viz.geometry import angle_difference, corners_to_grasps, grasps_to_corners
 
 BACKGROUND = (90, 110, 100)
 FILL = (250, 20, 200)
@@ -105,6 +105,22 @@ def test_center_transform_by_hand():
                                [[160, 160, 40, 20, 30]], atol=1e-9)
     image = np.arange(480 * 640 * 3, dtype=np.uint32).reshape(480, 640, 3).astype(np.uint8)
     np.testing.assert_array_equal(warp_image(image, matrix), image[80:400, 160:480])
+
+
+def test_a_translation_moves_grasps_as_their_corners_move():
+    # warp_grasps takes a short cut for translations (centres only); it must give what moving
+    # the four corners gives, angles normalised to [-90, 90) and sides positive as that does.
+    rng = np.random.default_rng(0)
+    grasps = np.column_stack([rng.uniform(-50, 700, (200, 2)), rng.uniform(-80, 80, (200, 2)),
+                              rng.uniform(-400, 400, 200)])
+    grasps[:3, 4] = [90.0, -90.0, 270.0]  # the period's ends
+    matrix = np.array([[1.0, 0, -160.25], [0, 1, 80.5]])
+    by_corners = corners_to_grasps(grasps_to_corners(grasps) + matrix[:, 2])
+    moved = warp_grasps(grasps, matrix)
+    np.testing.assert_allclose(moved[:, :4], by_corners[:, :4], atol=1e-9)
+    assert (angle_difference(moved[:, 4], by_corners[:, 4]) < 1e-9).all()
+    assert ((moved[:, 4] >= -90) & (moved[:, 4] < 90)).all()
+    np.testing.assert_allclose(moved[:3, 4], [-90, -90, -90])
 
 
 def test_center_transform_of_a_224_crop_fills_the_window():

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -66,6 +67,21 @@ def test_head_channels_map_to_anchor_and_cell():
                 i = (row * w + col) * k + a
                 assert out["deltas"][0, i].tolist() == [10.0 * a + j for j in range(5)]
                 assert out["logits"][0, i].tolist() == [10.0 * a, 10.0 * a + 1]
+
+
+def test_the_heads_run_as_one_convolution_and_give_what_each_gives_alone():
+    torch.manual_seed(0)
+    model = FCGN("mobilenet_v2", k=6).eval()
+    with torch.no_grad():
+        for head in (model.reg_head, model.cls_head):
+            head.weight.normal_(std=0.01)
+            head.bias.normal_()
+        seen = []
+        model.backbone.register_forward_hook(lambda module, args, out: seen.append(out))
+        out = model(torch.rand(2, 3, 64, 96))
+        features = seen[0]
+        np.testing.assert_allclose(out["deltas"], flatten_anchors(model.reg_head(features), 6), atol=1e-5)
+        np.testing.assert_allclose(out["logits"], flatten_anchors(model.cls_head(features), 6), atol=1e-5)
 
 
 def test_head_init():

@@ -87,14 +87,11 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     ta, tb = interleaved(lambda: voted.predict(image), lambda: detector.predict(image), max(3, repeats // 4))
     rows.append(line("1c. predict: --tta vs plain", "tta", ta, "plain", tb))
 
-    # 1d. the heads as forward runs them (one convolution over the stacked filters) vs two
+    # 1d. the heads as forward runs them (FCGN.heads: one convolution, filters stacked per call) vs two
     net = detector.net
     with torch.inference_mode():
         features = net.backbone(x)
-        weight = torch.cat([net.reg_head.weight, net.cls_head.weight])
-        bias = torch.cat([net.reg_head.bias, net.cls_head.bias])
-        ta, tb = interleaved(lambda: torch.nn.functional.conv2d(features, weight, bias, padding=1),
-                             lambda: (net.reg_head(features), net.cls_head(features)), repeats)
+        ta, tb = interleaved(lambda: net.heads(features), lambda: (net.reg_head(features), net.cls_head(features)), repeats)
     rows.append(line("1d. heads: one convolution vs two", "one", ta, "two", tb))
 
     # 2. matching on the GTs of every centre crop

@@ -252,16 +252,20 @@ class FCGN(nn.Module):
         # (x - mean) / std as one multiply-add: one pass over the input instead of two.
         features = self.backbone(torch.addcmul(-self.mean / self.std, images, 1 / self.std))  # (B, C, H', W')
         h, w = features.shape[-2:]
-        # The sibling heads run as one convolution over their stacked filters: the same function
-        # in one call, cheaper on a CPU than two (bench figure 1d).
-        heads = nn.functional.conv2d(features, torch.cat([self.reg_head.weight, self.cls_head.weight]),
-                                     torch.cat([self.reg_head.bias, self.cls_head.bias]), padding=1)
-        deltas, logits = heads.split([5 * self.k, 2 * self.k], dim=1)
+        deltas, logits = self.heads(features)
         return {
             "deltas": flatten_anchors(deltas, self.k),  # (B, H'*W'*k, 5)
             "logits": flatten_anchors(logits, self.k),  # (B, H'*W'*k, 2)
             "grid": (h, w),
         }
+
+    def heads(self, features: Tensor) -> tuple[Tensor, Tensor]:
+        """``(B, C, H', W')`` features -> the regression ``(B, 5k, H', W')`` and classification
+        ``(B, 2k, H', W')`` maps. The sibling heads run as one convolution over their stacked
+        filters: the same function in one call, cheaper on a CPU than two (bench figure 1d)."""
+        out = nn.functional.conv2d(features, torch.cat([self.reg_head.weight, self.cls_head.weight]),
+                                   torch.cat([self.reg_head.bias, self.cls_head.bias]), padding=1)
+        return out.split([5 * self.k, 2 * self.k], dim=1)
 
 
 def fused(model: nn.Module) -> nn.Module:

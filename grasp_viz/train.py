@@ -75,6 +75,10 @@ class TrainConfig:
     border_positives: float = 0.0
     cell_positives: float = 0.0  # px: likewise a GT centre this close to its cell's border, for the cell across it
     ignore_correct: bool = False  # mine no negative whose decoded box passes the metric (loss.not_wrong; not the paper's)
+    # Batch norms as a fixed affine map: their statistics and scales stay those of the start
+    # (ImageNet's), as in the co-author's later code; the paper's code trains them. Training
+    # statistics are those of batches of 8, 95 % crops; the test images are full scenes.
+    freeze_bn: bool = False
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
@@ -217,6 +221,9 @@ def train(cfg: TrainConfig) -> Path:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     lead = rank == 0  # only the first process logs, validates and writes checkpoints
     net = model.to(device, memory_format=torch.channels_last)
+    frozen = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)] if cfg.freeze_bn else []
+    for module in frozen:  # before DDP and the optimiser: no gradient is ever made for them
+        module.requires_grad_(False)
     # DDP averages the gradients of the processes' batches: the effective batch is world x batch_size.
     model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device] if device.type == "cuda" else None) \
         if world > 1 else net
@@ -283,6 +290,8 @@ def train(cfg: TrainConfig) -> Path:
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, disable=not (cfg.progress and lead),
                desc="train", unit="it")
     model.train()
+    for module in frozen:  # eval: normalise with the running statistics and never update them
+        module.eval()
     tic = time.perf_counter()
     for step in bar:
         for group in optimizer.param_groups:
@@ -415,10 +424,13 @@ def distributed_end(net: FCGN, world: int, lead: bool) -> None:
 
 @torch.no_grad()
 def validate(model: FCGN, anchors: AnchorConfig, items) -> float:
-    """Top-1 accuracy (paper protocol) on ``items``; the model is back in train mode after."""
+    """Top-1 accuracy (paper protocol) on ``items``; every module is back in its mode after
+    (frozen batch norms stay in eval mode)."""
     if not items:
         return float("nan")
+    modes = [(module, module.training) for module in model.modules()]
     model.eval()
     accuracy = evaluate_items(Detector(model, anchors, {}), items).accuracy
-    model.train()
+    for module, training in modes:
+        module.train(training)
     return accuracy

@@ -228,6 +228,29 @@ def test_extra_positives_are_wired_into_training(option, near, most, tmp_path):
     assert counts[0] < counts[near] <= most * counts[0]
 
 
+
+def test_frozen_batch_norms_keep_their_start_through_training_and_validation(tmp_path):
+    from grasp_viz.cli import main
+
+    # Without ImageNet weights a batch norm starts as the identity: mean 0, variance 1, scale 1,
+    # shift 0. Validating after each step puts the model through eval and back twice.
+    for frozen in (False, True):
+        out = tmp_path / str(frozen)
+        assert main(["train", "--iterations", "3", "--batch-size", "2", "--eval-every", "1", "--no-pretrained",
+                     "--val-fraction", "0.2", "--no-progress", "--out", str(out)] + ["--freeze-bn"] * frozen) == 0
+        last = torch.load(out / "last.pt", weights_only=True)
+        assert last["config"]["freeze_bn"] is frozen and len(last["history"]) == 3
+        state = last["state_dict"]
+        norms = [name[:-len(".running_mean")] for name in state if name.endswith(".running_mean")]
+        assert len(norms) == 52  # MobileNetV2's
+        start = {"running_mean": 0.0, "running_var": 1.0, "weight": 1.0, "bias": 0.0, "num_batches_tracked": 0}
+        kept = all(torch.all(state[f"{n}.{key}"] == value) for n in norms for key, value in start.items())
+        assert kept is frozen
+        torch.manual_seed(0)  # train's seed, before the model is made: its start
+        for name, value in FCGN().state_dict().items():  # the rest trained
+            assert torch.equal(state[name], value) is (kept and name.rsplit(".", 1)[0] in norms), name
+
+
 def test_batches_take_the_chosen_share_of_full_images():
     from grasp_viz.train import batches
 

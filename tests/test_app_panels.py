@@ -217,10 +217,14 @@ def test_the_header_and_the_selection_lead_the_panel_and_only_essentials_are_ope
         wait_for(lambda: "1 / 30" in page.inner_text("body"), what="the header")
         tab.view.selected = ("gt_pos", "o0")
         app.mark(tab.client.client_id)
-        header = page.get_by_text("1 / 30").first.bounding_box()
         wait_for(lambda: page.get_by_text("Selected: GT positive 0").count() > 0, what="the details")
-        selected = page.get_by_text("Selected: GT positive 0").first.bounding_box()
-        assert header["y"] < selected["y"] < header["y"] + header["height"] + 80  # directly under the header
+
+        def under_header() -> bool:  # positions once the panel has laid out (CI once read them mid-layout)
+            header = page.get_by_text("1 / 30").first.bounding_box()
+            selected = page.get_by_text("Selected: GT positive 0").first.bounding_box()
+            return header["y"] < selected["y"] < header["y"] + header["height"] + 80
+
+        wait_for(under_header, timeout=10.0, what="the selection directly under the header")
         assert page.get_by_text("Jump to id").first.is_visible() and page.get_by_text("Score ≥").first.is_visible()
         for hidden in ("Export corrected set", "Fine-tune", "Accuracy vs Jaccard threshold", "Confirm (C)"):
             assert not page.get_by_text(hidden).first.is_visible(), hidden

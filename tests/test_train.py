@@ -228,7 +228,6 @@ def test_extra_positives_are_wired_into_training(option, near, most, tmp_path):
     assert counts[0] < counts[near] <= most * counts[0]
 
 
-
 def test_frozen_batch_norms_keep_their_start_through_training_and_validation(tmp_path):
     from grasp_viz.cli import main
 

@@ -62,6 +62,25 @@ def cmd_cv(args: argparse.Namespace) -> None:
     print(report(cross_validate(cfg, args.only)))
 
 
+def cmd_cv_compare(args: argparse.Namespace) -> None:
+    from dataclasses import asdict
+
+    from grasp_viz.crossval import pair_folds, pairs_report, pooled, read_summary
+
+    if len(args.runs) % 2:
+        raise ValueError(f"give runs in pairs, A B [A B ...]: {len(args.runs)} given")
+    runs = []
+    for name_a, name_b in zip(args.runs[::2], args.runs[1::2]):
+        runs.append((name_a, name_b, pair_folds(read_summary(name_a), read_summary(name_b), args.checkpoint,
+                                                (name_a, name_b))))
+    if args.json:
+        print(json.dumps({"checkpoint": args.checkpoint, "pairs": [
+            {"a": a, "b": b, "folds": [asdict(p) for p in pairs], "total": pooled(pairs)} for a, b, pairs in runs],
+            "pooled": pooled([p for _, _, pairs in runs for p in pairs])}, indent=1))
+    else:
+        print(pairs_report(runs, args.checkpoint))
+
+
 def cmd_tune(args: argparse.Namespace) -> None:
     from grasp_viz.tune import report, tune
 
@@ -258,6 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
     train_options(p)
     p.add_argument("--only", type=int, nargs="+", help="run only these folds")
     p.set_defaults(run=cmd_cv)
+
+    p = sub.add_parser("cv-compare", help="pair cross-validations on the same folds image by image: B - A, "
+                       "images fixed and broken, sign test")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="cv output folders (or their summary.json) in pairs: "
+                   "A B [A B ...], e.g. baseline and lever for each training seed; the pairs are also pooled")
+    p.add_argument("--checkpoint", choices=("last", "kept", "ema"), default="last",
+                   help="which scoring to pair: the last step (default), the one kept by validation, the EMA")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=cmd_cv_compare)
 
     p = sub.add_parser("tune", help="hyper-parameter attempts scored on validation parts, never a test fold")
     train_options(p)

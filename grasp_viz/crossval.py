@@ -5,15 +5,22 @@
 Model selection inside a fold uses the validation part of its training folds (``train.py``);
 the test fold is scored once, at the end, with the paper's protocol. The summary gives the
 Table I row and Table II column as mean and standard deviation over folds.
+
+Two runs on the same folds (a lever against the baseline, one training seed each) are paired
+image by image with ``pair_folds`` (``grasp-viz cv-compare A B``): per fold B - A and the
+images B fixes and breaks, and an exact sign test over the discordant images
+(``compare.sign_test``); several pairs (one per seed) are pooled over all their folds.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
+from grasp_viz.compare import sign_test
 from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items
 from grasp_viz.detector import Detector
@@ -85,4 +92,115 @@ def report(summary: dict) -> str:
     fit = summary["last_step"]["fit"]
     lines.append(f"last step on its own training images: top-1 {100 * fit['mean']:.1f} ± {100 * fit['std']:.1f} "
                  f"(per fold {', '.join(f'{100 * f:.1f}' for f in fit['per_fold'])})")
+    return "\n".join(lines)
+
+
+# --- two runs paired fold by fold ----------------------------------------------------------
+
+# Which scoring of a summary to pair: the last step, the checkpoint kept by validation (the
+# summary's top level) or the weight average.
+CHECKPOINTS = {"last": "the last step", "kept": "kept by validation", "ema": "the weight average (EMA)"}
+
+
+def read_summary(path) -> dict:
+    """The ``summary.json`` that ``cross_validate`` wrote, given it or its run's folder.
+
+    Raises:
+        OSError: the file cannot be read (it names the file).
+        ValueError: not JSON (naming the file and line) or not a cv summary.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "summary.json"
+    text = path.read_text()
+    try:
+        summary = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: line {error.lineno}: not JSON ({error.msg})") from error
+    if not isinstance(summary, dict) or not {"split", "per_fold", "last_step"} <= summary.keys():
+        raise ValueError(f"{path}: not a grasp-viz cv summary (no split, per_fold and last_step)")
+    return summary
+
+
+@dataclass(frozen=True)
+class FoldPair:
+    """One test fold scored by runs A and B: their top-1 (fractions) and the images B fixes
+    (A wrong, B right) and breaks (A right, B wrong)."""
+
+    fold: int
+    images: int
+    a: float
+    b: float
+    fixed: list[str]
+    broken: list[str]
+
+
+def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str] = ("A", "B")) -> list[FoldPair]:
+    """The folds both ``read_summary`` dicts scored, paired image by image, in fold order.
+
+    ``checkpoint``: a key of ``CHECKPOINTS``. Raises ValueError (naming ``names``) when the
+    runs are of different splits, share no fold, or a shared fold has other test images.
+    """
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, not {checkpoint!r}")
+    if a["split"] != b["split"]:
+        raise ValueError(f"{names[0]} is {a['split']}-wise and {names[1]} {b['split']}-wise: not the same folds")
+
+    def per_fold(summary: dict, name: str) -> dict[int, dict[str, bool]]:
+        part = summary if checkpoint == "kept" else summary.get({"last": "last_step", "ema": "ema"}[checkpoint])
+        if part is None:
+            raise ValueError(f"{name} did not score {CHECKPOINTS[checkpoint]} (a run without --ema)")
+        if any("per_image" not in result for result in part["per_fold"]):
+            raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")
+        return {result["fold"]: {image["id"]: bool(image["correct"]) for image in result["per_image"]}
+                for result in part["per_fold"]}
+
+    folds_a, folds_b = per_fold(a, names[0]), per_fold(b, names[1])
+    shared = sorted(folds_a.keys() & folds_b.keys())
+    if not shared:
+        raise ValueError(f"{names[0]} scored folds {sorted(folds_a)} and {names[1]} folds {sorted(folds_b)}: none in common")
+    pairs = []
+    for fold in shared:
+        x, y = folds_a[fold], folds_b[fold]
+        if x.keys() != y.keys():
+            raise ValueError(f"fold {fold}: {names[0]} and {names[1]} scored other test images "
+                             f"({len(x.keys() - y.keys())} and {len(y.keys() - x.keys())} not in the other): "
+                             "other --folds, --objects or --seed")
+        ids = sorted(x)
+        pairs.append(FoldPair(fold, len(ids), float(np.mean([x[i] for i in ids])), float(np.mean([y[i] for i in ids])),
+                              [i for i in ids if y[i] and not x[i]], [i for i in ids if x[i] and not y[i]]))
+    return pairs
+
+
+def pooled(pairs: list[FoldPair]) -> dict:
+    """Folds of one or more pairs of runs together: the means of A and B over the folds (as the
+    5-fold figures are), B - A per fold, folds up and down, and the sign test of all the images
+    fixed against all broken."""
+    differences = [p.b - p.a for p in pairs]
+    fixed, broken = sum(len(p.fixed) for p in pairs), sum(len(p.broken) for p in pairs)
+    return {"folds": len(pairs), "a": float(np.mean([p.a for p in pairs])), "b": float(np.mean([p.b for p in pairs])),
+            "difference": float(np.mean(differences)), "difference_std": float(np.std(differences)),
+            "up": sum(d > 0 for d in differences), "down": sum(d < 0 for d in differences),
+            "fixed": fixed, "broken": broken, "p_value": sign_test(fixed, broken)}
+
+
+def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = "last") -> str:
+    """What ``grasp-viz cv-compare`` prints: each pair of runs fold by fold with its total,
+    then, for several pairs, all their folds pooled."""
+
+    def total(label: str, pairs: list[FoldPair]) -> str:
+        t = pooled(pairs)
+        return (f"{label}: A {100 * t['a']:.1f} %  B {100 * t['b']:.1f} %  B - A {100 * t['difference']:+.1f} "
+                f"± {100 * t['difference_std']:.1f} points; folds up {t['up']}, down {t['down']}; "
+                f"fixed {t['fixed']}, broken {t['broken']}, sign test p = {t['p_value']:.2f}")
+
+    lines = [f"top-1 of {CHECKPOINTS[checkpoint]}, paired image by image"]
+    for name_a, name_b, pairs in runs:
+        lines += [f"A {name_a}", f"B {name_b}"]
+        lines += [f"  fold {p.fold}: A {100 * p.a:5.1f} %  B {100 * p.b:5.1f} %  B - A {100 * (p.b - p.a):+6.1f}  "
+                  f"(fixed {len(p.fixed)}, broken {len(p.broken)} of {p.images})" for p in pairs]
+        lines.append(total(f"  {len(pairs)} fold{'s' * (len(pairs) > 1)}", pairs))
+    if len(runs) > 1:
+        everything = [p for _, _, pairs in runs for p in pairs]
+        lines.append(total(f"pooled, {len(runs)} pairs, {len(everything)} folds", everything))
     return "\n".join(lines)

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from grasp_viz.cornell import open_cornell
-from grasp_viz.crossval import cross_validate, report
+from grasp_viz.cli import main
+from grasp_viz.crossval import cross_validate, pair_folds, pairs_report, pooled, read_summary, report
 from grasp_viz.data import cornell_items
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
 from grasp_viz.evaluate import evaluate_items
@@ -93,3 +94,67 @@ def test_a_second_call_scores_finished_folds_resumes_cut_ones_and_refuses_other_
     assert cross_validate(cfg, folds=[0])["per_fold"][0] == first["per_fold"][0]
     with pytest.raises(ValueError, match=r"\(cell_positives 0.0 there, 4.0 here\)"):
         cross_validate(replace(cfg, cell_positives=4.0), folds=[0])
+
+
+def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False):
+    """A summary as cross_validate writes it, reduced to what pairing reads."""
+    per_fold = [{"fold": f, "accuracy": sum(c.values()) / len(c),
+                 "per_image": [{"id": i, "correct": ok} for i, ok in c.items()]} for f, c in folds.items()]
+    summary = {"split": split, "per_fold": per_fold, "last_step": {"per_fold": per_fold}}
+    if ema:
+        summary["ema"] = {"per_fold": per_fold}
+    path.mkdir()
+    (path / "summary.json").write_text(json.dumps(summary))
+    return path
+
+
+def test_two_runs_pair_image_by_image_and_pool_over_seeds(tmp_path, capsys):
+    a = write_summary(tmp_path / "a", "image", {0: {"p1": True, "p2": True, "p3": False, "p4": False},
+                                                 1: {"p5": True, "p6": True}, 2: {"p7": True}})
+    b = write_summary(tmp_path / "b", "image", {0: {"p1": True, "p2": False, "p3": True, "p4": True},
+                                                 1: {"p5": False, "p6": True}})
+    pairs = pair_folds(read_summary(a), read_summary(b / "summary.json"))
+    # fold 2 is only in A: left out; fold 0: B fixes p3 and p4 and breaks p2; fold 1: breaks p5
+    assert [(p.fold, p.images, p.a, p.b, p.fixed, p.broken) for p in pairs] == [
+        (0, 4, 0.5, 0.75, ["p3", "p4"], ["p2"]), (1, 2, 1.0, 0.5, [], ["p5"])]
+    total = pooled(pairs)
+    # means over folds as the 5-fold figures are: (0.5 + 1) / 2, (0.75 + 0.5) / 2; B - A per fold +0.25, -0.5
+    assert total == {"folds": 2, "a": 0.75, "b": 0.625, "difference": -0.125, "difference_std": 0.375,
+                     "up": 1, "down": 1, "fixed": 2, "broken": 2, "p_value": 1.0}
+    # a second seed pooled with the first: 3 more broken, none fixed
+    c = write_summary(tmp_path / "c", "image", {0: {"q1": True, "q2": True, "q3": True}})
+    d = write_summary(tmp_path / "d", "image", {0: {"q1": False, "q2": False, "q3": False}})
+    assert main(["cv-compare", str(a), str(b), str(c), str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "  fold 0: A  50.0 %  B  75.0 %  B - A  +25.0  (fixed 2, broken 1 of 4)" in out
+    assert "  1 fold: A 100.0 %  B 0.0 %  B - A -100.0 ± 0.0 points; folds up 0, down 1; fixed 0, broken 3" in out
+    # 3 folds, B - A +25, -50, -100: mean -41.7; 2 fixed, 5 broken: p = 2 (1 + 7 + 21) / 128 = 0.45
+    assert out.rstrip().endswith("pooled, 2 pairs, 3 folds: A 83.3 %  B 41.7 %  B - A -41.7 ± 51.4 points; "
+                                 "folds up 1, down 2; fixed 2, broken 5, sign test p = 0.45")
+    assert main(["cv-compare", str(c), str(d), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["pooled"]["p_value"] == pytest.approx(0.25)  # 0 of 3: 2 / 8
+    assert pairs_report([("a", "b", pairs)], "kept").startswith("top-1 of kept by validation, paired")
+
+
+def test_pairing_refuses_runs_that_are_not_the_same_folds(tmp_path, capsys):
+    a = write_summary(tmp_path / "a", "image", {0: {"p1": True, "p2": False}})
+    with pytest.raises(ValueError, match=r"^A is image-wise and B object-wise: not the same folds$"):
+        pair_folds(read_summary(a), read_summary(write_summary(tmp_path / "b", "object", {0: {"p1": True}})))
+    with pytest.raises(ValueError, match=r"^fold 0: A and B scored other test images \(1 and 1 not in the other\)"):
+        pair_folds(read_summary(a), read_summary(write_summary(tmp_path / "c", "image", {0: {"p1": True, "p9": True}})))
+    with pytest.raises(ValueError, match=r"^A scored folds \[0\] and B folds \[3\]: none in common$"):
+        pair_folds(read_summary(a), read_summary(write_summary(tmp_path / "d", "image", {3: {"p1": True}})))
+    with pytest.raises(ValueError, match=r"^B did not score the weight average \(EMA\)"):
+        pair_folds(read_summary(write_summary(tmp_path / "e", "image", {0: {"p1": True}}, ema=True)),
+                   read_summary(a), "ema")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"split": "image",\n "per_fold": [,]}\n')
+    assert main(["cv-compare", str(a), str(bad)]) == 2
+    assert capsys.readouterr().err == f"grasp-viz cv-compare: error: {bad}: line 2: not JSON (Expecting value)\n"
+    assert main(["cv-compare", str(a), str(tmp_path / "missing")]) == 2
+    assert f"error: {tmp_path / 'missing'}: No such file or directory" in capsys.readouterr().err
+    assert main(["cv-compare", str(a)]) == 2
+    assert capsys.readouterr().err == "grasp-viz cv-compare: error: give runs in pairs, A B [A B ...]: 1 given\n"
+    (tmp_path / "list.json").write_text("[]")
+    with pytest.raises(ValueError, match="list.json: not a grasp-viz cv summary"):
+        read_summary(tmp_path / "list.json")

@@ -72,7 +72,7 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
 def _summarise(results: list[dict]) -> dict:
     """The folds' results and, per metric threshold, their mean and standard deviation."""
     summary = {"folds": [r["fold"] for r in results], "per_fold": results}
-    for table in ("table_i_jaccard_at_30deg", "table_ii_angle_at_25pct"):
+    for table in ("table_i_jaccard_at_30deg", "table_ii_angle_at_25pct", "top_k"):
         summary[table] = {key: {"mean": float(np.mean([r[table][key] for r in results])),
                                 "std": float(np.std([r[table][key] for r in results]))}
                           for key in results[0][table]}
@@ -88,7 +88,8 @@ def report(summary: dict) -> str:
     for title, part in parts + ([("weight average (EMA)", summary["ema"])] if "ema" in summary else []):
         lines += [f"{title}:",
                   f"  Table I  (angle < 30 deg), Jaccard >  {row(part, 'table_i_jaccard_at_30deg')}",
-                  f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}"]
+                  f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}",
+                  f"  a right grasp among the best          {row(part, 'top_k')}"]
     fit = summary["last_step"]["fit"]
     lines.append(f"last step on its own training images: top-1 {100 * fit['mean']:.1f} ± {100 * fit['std']:.1f} "
                  f"(per fold {', '.join(f'{100 * f:.1f}' for f in fit['per_fold'])})")

@@ -28,6 +28,11 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
                                                                   for i in r["per_image"]})
     assert json.loads((tmp_path / "summary.json").read_text())["split"] == "object"
     assert "Table II" in report(summary) and "last step:" in report(summary)
+    tops = [r["top_k"]["3"] for r in summary["per_fold"]]
+    assert summary["top_k"]["3"]["mean"] == pytest.approx(sum(tops) / 2)
+    assert all(r["top_k"]["1"] == r["accuracy"] for r in summary["per_fold"])
+    assert (f"a right grasp among the best          1: {100 * summary['top_k']['1']['mean']:.1f} ± "
+            f"{100 * summary['top_k']['1']['std']:.1f}  3: ") in report(summary)
     # without a validation part the kept checkpoint is the last step: both scorings agree
     last = summary["last_step"]
     assert last["folds"] == [0, 3] and [r["per_image"] for r in last["per_fold"]] == [

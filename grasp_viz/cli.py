@@ -255,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="mine no hard negative whose decoded box passes the metric (not the paper's)")
         p.add_argument("--freeze-bn", action="store_true", default=None,
                        help="keep the batch norms' statistics and scales from the start, ImageNet's (not the paper's)")
+        p.add_argument("--rank-loss", type=float, metavar="WEIGHT",
+                       help="add a listwise ranking term: a softmax over each image's anchors, its positives the "
+                       "target (not the paper's; 0: off)")
         p.add_argument("--anchor-offset", type=float, metavar="DEG",
                        help="turn the anchor angles (90/k puts 0 and 90 deg at bin centres; the paper: 0)")
         p.add_argument("--max-shift", type=float, help="augmentation: crop shift in px (paper: 50)")

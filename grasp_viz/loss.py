@@ -6,6 +6,16 @@ N is the number of positive anchors in the batch; the hard negatives of an image
 unmatched anchors with the highest graspable score (the ones the classifier gets most wrong).
 The paper's literal form is used: alpha = 10 and un-normalised offsets (the co-author's code
 instead divides by std and weights by 2 / (4N + 1); see docs/fcgn-reference.md, Sec. 4).
+
+Optionally (``rank_weight`` > 0; not the paper's) a listwise ranking term is added:
+
+    L_rank = mean over images b with a positive of  logsumexp_{j in A} s_j - logsumexp_{i in P_b} s_i
+
+with s the logit margin (log-odds of "graspable") of every anchor of the image and P_b its
+positives: the cross-entropy of "the top-1 is a positive" under a softmax over the image's
+anchors. The paper's loss scores each anchor on its own; the benchmark takes one anchor per
+image, and on Cornell the right grasp is among the top 3 far more often than it is the top 1
+(model/README.md).
 """
 
 from __future__ import annotations
@@ -85,17 +95,30 @@ def not_wrong(outputs: dict, gts: list[torch.Tensor], config: AnchorConfig, cand
     return out.to(candidates.device)
 
 
+def rank_loss(score: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
+    """``L_rank`` of the module docstring: ``score`` ``(B, A)`` logit margins, ``positive``
+    ``(B, A)`` bool; 0 (with a gradient path) when no image has a positive."""
+    has = positive.any(dim=1)  # (B,)
+    if not has.any():
+        return score.sum() * 0.0
+    score = score[has]
+    picked = score.masked_fill(~positive[has], -torch.inf)
+    return (score.logsumexp(dim=1) - picked.logsumexp(dim=1)).mean()
+
+
 def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
-              ignore: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+              ignore: torch.Tensor | None = None, rank_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """Eq. (3)-(5) on the network's raw outputs.
 
     Args:
         outputs: ``{"deltas": (B, A, 5), "logits": (B, A, 2)}`` from ``FCGN.forward``.
         matches: ``(B, A)`` from ``targets``; target_deltas: ``(B, A, 5)``.
         ignore: ``(B, A)`` bool anchors left out of the mining (``not_wrong``); ``None``: the paper's.
+        rank_weight: weight of the listwise ranking term ``rank_loss`` (0: the paper's loss).
     Returns:
-        ``{"loss", "cls", "reg"}`` scalars (``loss = cls + ALPHA * reg``) and ``"positives"``.
-        With no positive in the batch the loss is 0 (finite), as no negative is mined.
+        ``{"loss", "cls", "reg", "rank"}`` scalars (``loss = cls + ALPHA * reg + rank_weight * rank``)
+        and ``"positives"``. With no positive in the batch the loss is 0 (finite), as no
+        negative is mined.
     """
     logits, deltas = outputs["logits"], outputs["deltas"]
     positive = matches != UNMATCHED  # (B, A)
@@ -108,4 +131,6 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
     cls = ce[positive | negative].sum() / n
     reg = F.smooth_l1_loss(deltas[positive], target_deltas[positive], beta=1.0, reduction="sum") / n
     ignored = torch.zeros(()) if ignore is None else ignore.sum()
-    return {"loss": cls + ALPHA * reg, "cls": cls, "reg": reg, "positives": positive.sum(), "ignored": ignored}
+    rank = rank_loss(logits[..., 1] - logits[..., 0], positive) if rank_weight else torch.zeros(())
+    return {"loss": cls + ALPHA * reg + rank_weight * rank, "cls": cls, "reg": reg, "rank": rank,
+            "positives": positive.sum(), "ignored": ignored}

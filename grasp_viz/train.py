@@ -79,6 +79,9 @@ class TrainConfig:
     # (ImageNet's), as in the co-author's later code; the paper's code trains them. Training
     # statistics are those of batches of 8, 95 % crops; the test images are full scenes.
     freeze_bn: bool = False
+    # Weight of a listwise ranking term (loss.rank_loss: a softmax over each image's anchors,
+    # the positives as the target) beside eqs. (3)-(5); 0: the paper's loss.
+    rank_loss: float = 0.0
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
@@ -308,7 +311,7 @@ def train(cfg: TrainConfig) -> Path:
             positive = matches != UNMATCHED
             score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
             ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
-        losses = fcgn_loss(outputs, matches, deltas, ignore)
+        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss)
         if not all_agree(torch.isfinite(losses["loss"]), world):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)

@@ -110,3 +110,34 @@ def test_a_negative_whose_box_is_right_is_not_mined_and_the_next_hardest_is():
     assert not mined[0, twin] and mined.sum() == 3 and mined[0, -1]  # the next hardest fill in
     losses = fcgn_loss(out, matches, deltas, ignore)
     assert losses["ignored"] == ignore.sum() and losses["cls"] < fcgn_loss(out, matches, deltas)["cls"]
+
+
+def test_rank_loss_by_hand():
+    # margins s = logit 1 - logit 0. Image 0: s = (ln 3, 0, 0, 0), anchor 0 positive:
+    # logsumexp = ln 6, the positives' = ln 3 -> ln 2. Image 1: s = 0, anchors 1 and 2 positive:
+    # ln 4 - ln 2 = ln 2. Image 2 has no positive and is left out of the mean.
+    logits = torch.zeros(3, 4, 2, requires_grad=True)
+    with torch.no_grad():
+        logits[0, 0, 1] = math.log(3)
+    matches = torch.full((3, 4), UNMATCHED)
+    matches[0, 0], matches[1, 1], matches[1, 2] = 0, 0, 1
+    deltas = torch.zeros(3, 4, 5)
+    plain = fcgn_loss({"logits": logits, "deltas": deltas}, matches, deltas)
+    ranked = fcgn_loss({"logits": logits, "deltas": deltas}, matches, deltas, rank_weight=2.0)
+    assert plain["rank"].item() == 0.0 and ranked["cls"].item() == plain["cls"].item()
+    assert ranked["rank"].item() == pytest.approx(math.log(2))
+    assert ranked["loss"].item() == pytest.approx(plain["loss"].item() + 2 * math.log(2))
+    # its gradient raises the positive and lowers the others: d/ds_i = softmax_i - [i positive] * softmax_i / sum_P
+    ranked["rank"].backward()
+    grad = logits.grad[..., 1]  # = d/ds, since s = logit 1 - logit 0
+    assert grad[0].tolist() == pytest.approx([(0.5 - 1) / 2, 1 / 12, 1 / 12, 1 / 12])
+    assert grad[1].tolist() == pytest.approx([1 / 8, -1 / 8, -1 / 8, 1 / 8]) and grad[2].abs().sum() == 0
+
+
+def test_rank_loss_without_positives_is_a_finite_zero():
+    logits = torch.randn(2, 600, 2, requires_grad=True)
+    out = fcgn_loss({"logits": logits, "deltas": torch.zeros(2, 600, 5)}, torch.full((2, 600), UNMATCHED),
+                    torch.zeros(2, 600, 5), rank_weight=1.0)
+    assert out["rank"].item() == 0.0 and out["loss"].item() == 0.0
+    out["loss"].backward()
+    assert torch.isfinite(logits.grad).all()

@@ -210,6 +210,23 @@ def test_the_ignore_band_is_wired_into_training(tmp_path):
     assert counts[False] == 0 and counts[True] > 0
 
 
+def test_the_ranking_term_is_wired_into_training(tmp_path):
+    from grasp_viz.cli import main
+
+    histories = {}
+    for weight in ("0", "2.5"):
+        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+                     "--val-fraction", "0", "--no-progress", "--rank-loss", weight,
+                     "--out", str(tmp_path / weight)]) == 0
+        last = torch.load(tmp_path / weight / "last.pt", weights_only=True)
+        assert last["config"]["rank_loss"] == float(weight)
+        histories[weight] = last["history"]
+    # step 1 starts from the same weights and batch: the term alone tells the two losses apart
+    first, ranked = histories["0"][0], histories["2.5"][0]
+    assert first["rank"] == 0 and ranked["rank"] > 0 and ranked["cls"] == pytest.approx(first["cls"])
+    assert ranked["loss"] == pytest.approx(first["loss"] + 2.5 * ranked["rank"])
+
+
 # 15 deg = 90/k: every GT but one exactly at an anchor's angle gets a second anchor (at most 1
 # more); 16 px = half a cell: every centre inside the grid's edge gets 1 to 3 more.
 @pytest.mark.parametrize("option, near, most", [("border_positives", 15, 2), ("cell_positives", 16, 4)])

@@ -356,6 +356,15 @@ def train(cfg: TrainConfig) -> Path:
 RUN_ONLY = ("out", "resume", "log", "progress", "threads", "device")
 
 
+def same_setting(there, here) -> bool:
+    """Whether a saved setting and this call's are the same: equal, or paths that name the
+    same file from here (``../data`` and ``/work/data``); lists of paths element by element."""
+    if isinstance(there, list) and isinstance(here, list):
+        return len(there) == len(here) and all(map(same_setting, there, here))
+    return there == here or (isinstance(there, str) and isinstance(here, str)
+                             and os.path.realpath(there) == os.path.realpath(here))
+
+
 def train_or_resume(cfg: TrainConfig) -> Path:
     """``train(cfg)``, or carry on from what an earlier call left in ``cfg.out`` (``cv`` and
     ``tune`` call it per run): a finished run is kept as it is, a cut one (killed, or out of
@@ -372,7 +381,7 @@ def train_or_resume(cfg: TrainConfig) -> Path:
     # A run saved before an option existed ran with its default (the paper's behaviour).
     there = {**config_dict(TrainConfig()), **saved["config"]}
     differ = [f"{key} {there[key]!r} there, {value!r} here" for key, value in config_dict(cfg).items()
-              if key not in RUN_ONLY and there[key] != value]
+              if key not in RUN_ONLY and not same_setting(there[key], value)]
     if differ:
         raise ValueError(f"{last} is a run with other settings ({'; '.join(differ)}): give another --out")
     if saved["step"] < cfg.iterations:

@@ -1,5 +1,7 @@
 import json
+import os
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -92,6 +94,10 @@ def test_a_second_call_scores_finished_folds_resumes_cut_ones_and_refuses_other_
     with pytest.raises(ValueError, match=rf"^{tmp_path}/fold0/last.pt is a run with other settings "
                                          r"\(lr 0.0003 there, 0.001 here\): give another --out$"):
         cross_validate(replace(cfg, lr=1e-3), folds=[0])
+    # the same folder named another way is the same run: scored, not refused or retrained
+    assert cross_validate(replace(cfg, dataset=Path(os.path.relpath(DEMO_ROOT))), folds=[0])["per_fold"][0] == \
+        first["per_fold"][0]
+    assert (tmp_path / "fold0" / "last.pt").stat().st_mtime_ns == stamp
     # a run saved before an option existed is that option's default run: kept, not refused
     old = torch.load(tmp_path / "fold0" / "last.pt", weights_only=True)
     del old["config"]["cell_positives"]

@@ -151,10 +151,14 @@ def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str
         part = summary if checkpoint == "kept" else summary.get({"last": "last_step", "ema": "ema"}[checkpoint])
         if part is None:
             raise ValueError(f"{name} did not score {CHECKPOINTS[checkpoint]} (a run without --ema)")
-        if any("per_image" not in result for result in part["per_fold"]):
-            raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")
-        return {result["fold"]: {image["id"]: bool(image["correct"]) for image in result["per_image"]}
-                for result in part["per_fold"]}
+        try:
+            if any("per_image" not in result for result in part["per_fold"]):
+                raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")
+            return {int(result["fold"]): {str(image["id"]): bool(image["correct"]) for image in result["per_image"]}
+                    for result in part["per_fold"]}
+        except (KeyError, TypeError, AttributeError) as error:  # a summary edited by hand, or another file
+            raise ValueError(f"{name} is not a grasp-viz cv summary: its folds' per-image results are malformed "
+                             f"({type(error).__name__}: {error})") from error
 
     folds_a, folds_b = per_fold(a, names[0]), per_fold(b, names[1])
     shared = sorted(folds_a.keys() & folds_b.keys())

@@ -166,6 +166,12 @@ def test_pairing_refuses_runs_that_are_not_the_same_folds(tmp_path, capsys):
     assert f"error: {tmp_path / 'missing'}: No such file or directory" in capsys.readouterr().err
     assert main(["cv-compare", str(a)]) == 2
     assert capsys.readouterr().err == "grasp-viz cv-compare: error: give runs in pairs, A B [A B ...]: 1 given\n"
+    broken = json.loads((a / "summary.json").read_text())
+    del broken["last_step"]["per_fold"][0]["per_image"][0]["correct"]
+    (tmp_path / "edited.json").write_text(json.dumps(broken))
+    assert main(["cv-compare", str(a), str(tmp_path / "edited.json")]) == 2
+    assert capsys.readouterr().err == (f"grasp-viz cv-compare: error: {tmp_path / 'edited.json'} is not a grasp-viz cv "
+                                       "summary: its folds' per-image results are malformed (KeyError: 'correct')\n")
     (tmp_path / "list.json").write_text("[]")
     with pytest.raises(ValueError, match="list.json: not a grasp-viz cv summary"):
         read_summary(tmp_path / "list.json")

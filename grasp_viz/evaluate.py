@@ -131,11 +131,10 @@ def evaluate_predictions(items: list[Item], predictions: dict[str, Predictions],
     top1, scores, ranks = [], [], []
     for name, item in zip(names, items):
         p = predictions.get(name)
-        best = None if p is None or len(p.scores) == 0 else int(np.argmax(p.scores))
-        top1.append(None if best is None else p.grasps[best])
-        scores.append(np.nan if best is None else p.scores[best])
-        order = [] if best is None else np.argsort(-np.asarray(p.scores), kind="stable")[:RANKS[-1]]
-        ranks.append(0 if best is None else first_correct(np.asarray(p.grasps)[order], item.grasps))
+        order = [] if p is None else np.argsort(-np.asarray(p.scores), kind="stable")  # best first; ties: file order
+        top1.append(p.grasps[order[0]] if len(order) else None)
+        scores.append(p.scores[order[0]] if len(order) else np.nan)
+        ranks.append(first_correct(np.asarray(p.grasps)[order[:RANKS[-1]]], item.grasps) if len(order) else 0)
     return Evaluation(
         ids=[item.id for item in items],
         top1=np.array([np.full(5, np.nan) if t is None else t for t in top1]).reshape(-1, 5),

@@ -358,7 +358,7 @@ RUN_ONLY = ("out", "resume", "log", "progress", "threads", "device")
 
 def same_setting(there, here) -> bool:
     """Whether a saved setting and this call's are the same: equal, or paths that name the
-    same file from here (``../data`` and ``/work/data``); lists of paths element by element."""
+    same file from here (a relative and an absolute name of one folder); lists element by element."""
     if isinstance(there, list) and isinstance(here, list):
         return len(there) == len(here) and all(map(same_setting, there, here))
     return there == here or (isinstance(there, str) and isinstance(here, str)

@@ -14,6 +14,7 @@ Cells follow the paper's ceil rule (see ``cell_of``): cell ``col`` covers the x 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import torch
@@ -47,8 +48,14 @@ class AnchorConfig:
         """All anchors of an ``H x W`` grid.
 
         Returns:
-            ``(H * W * k, 5)`` float32 ``(x, y, w, h, theta)``, in the documented order.
+            ``(H * W * k, 5)`` float32 ``(x, y, w, h, theta)``, in the documented order: a copy
+            of a table built once per config and grid (``predict`` asks for it twice an image;
+            building it, a dozen small tensor operations, took 0.2 ms on this project's CPU).
         """
+        return self._table(tuple(grid)).clone()
+
+    @functools.lru_cache(maxsize=32)  # a config is frozen and hashable: a key like the grid
+    def _table(self, grid: tuple[int, int]) -> torch.Tensor:
         h, w = grid
         ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")  # (H, W)
         centres = (torch.stack([xs, ys], -1).reshape(-1, 1, 2) + 0.5) * self.stride  # (HW, 1, 2)

@@ -5,7 +5,7 @@ Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both
 1. end-to-end ``Detector.predict`` (crop, network, decode, map back) vs the backbone it runs;
    1a. that backbone (batch norm folded) vs the trained one; 1b. predict in channels-last vs
    contiguous memory; 1c. with test-time augmentation vs without; 1d. the two sibling heads
-   as the one convolution ``FCGN.forward`` runs vs two;
+   as predict runs them (one matrix product, ``network.conv3x3_matrix``) vs two convolutions;
 2. the paper's matching vs IoU matching (rotated Jaccard >= 0.5 with shapely) on the GTs of
    the dataset's centre crops;
 3. scoring a whole dataset with the rectangle metric (Tables I and II) vs one image;
@@ -87,12 +87,12 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     ta, tb = interleaved(lambda: voted.predict(image), lambda: detector.predict(image), max(3, repeats // 4))
     rows.append(line("1c. predict: --tta vs plain", "tta", ta, "plain", tb))
 
-    # 1d. the heads as forward runs them (FCGN.heads: one convolution, filters stacked per call) vs two
+    # 1d. the heads as predict runs them (FCGN.heads of the inference copy: one matrix product) vs two
     net = detector.net
     with torch.inference_mode():
         features = net.backbone(x)
         ta, tb = interleaved(lambda: net.heads(features), lambda: (net.reg_head(features), net.cls_head(features)), repeats)
-    rows.append(line("1d. heads: one convolution vs two", "one", ta, "two", tb))
+    rows.append(line("1d. heads: one product vs two convs", "one", ta, "two", tb))
 
     # 2. matching on the GTs of every centre crop
     crops = [torch.from_numpy(center_crop(i.image, i.grasps)[1]).float() for i in items]

@@ -194,7 +194,7 @@ class Detector:
         matrix = input_transform(image.shape[:2], full_image)
         net_input = image if full_image else warp_image(image, matrix, OUT_SIZE)
         h, w = net_input.shape[:2]
-        views = tta_views((h, w))[:8 if self.tta else 1]
+        views = tta_views((h, w)) if self.tta else [np.eye(2, 3)]  # the identity alone: no 8 maps to build
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
         # The first is the identity: the plain input, not resampled.
         batch = to_tensor(np.stack([net_input] + [

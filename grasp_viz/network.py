@@ -244,6 +244,9 @@ class FCGN(nn.Module):
         # Buffers follow .to(device); not persistent, so checkpoints hold only learned state.
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        # Set by ``fused`` only: both heads' filters as one matrix (``conv3x3_matrix``).
+        self.register_buffer("heads_matrix", None, persistent=False)
+        self.register_buffer("heads_bias", None, persistent=False)
 
     def forward(self, images: Tensor) -> dict[str, Tensor | tuple[int, int]]:
         # A 1-channel batch would broadcast against the 3-channel mean and run silently.
@@ -262,15 +265,35 @@ class FCGN(nn.Module):
     def heads(self, features: Tensor) -> tuple[Tensor, Tensor]:
         """``(B, C, H', W')`` features -> the regression ``(B, 5k, H', W')`` and classification
         ``(B, 2k, H', W')`` maps. The sibling heads run as one convolution over their stacked
-        filters: the same function in one call, cheaper on a CPU than two (bench figure 1d)."""
-        out = nn.functional.conv2d(features, torch.cat([self.reg_head.weight, self.cls_head.weight]),
-                                   torch.cat([self.reg_head.bias, self.cls_head.bias]), padding=1)
+        filters: the same function in one call, cheaper on a CPU than two (bench figure 1d).
+        The inference copy (``fused``) runs that convolution as a matrix product and a fold."""
+        if self.heads_matrix is not None:
+            b, c, h, w = features.shape
+            taps = self.heads_matrix @ features.reshape(b, c, h * w)  # (B, O*9, H'*W'): each filter tap at each cell
+            out = nn.functional.fold(taps, (h, w), 3, padding=1) + self.heads_bias.view(1, -1, 1, 1)
+        else:
+            out = nn.functional.conv2d(features, torch.cat([self.reg_head.weight, self.cls_head.weight]),
+                                       torch.cat([self.reg_head.bias, self.cls_head.bias]), padding=1)
         return out.split([5 * self.k, 2 * self.k], dim=1)
+
+
+def conv3x3_matrix(weight: Tensor) -> Tensor:
+    """The filters ``(O, C, 3, 3)`` of a 3x3 convolution (stride 1, zero padding 1) as the
+    ``(O*9, C)`` matrix that ``heads`` multiplies the features by.
+
+    Row ``o*9 + 3i + j`` holds tap ``(2 - i, 2 - j)`` of filter ``o``: ``fold`` adds column block
+    ``(i, j)`` of the cell at ``(y, x)`` into output ``(y + i - 1, x + j - 1)``, so output
+    ``(y, x)`` sums ``W[:, :, i', j'] f(y + i' - 1, x + j' - 1)`` over the taps -- the
+    convolution. On this project's CPU, MKL's matrix product beats oneDNN's convolution for a
+    10 x 10 map of 1280 channels by about 2x: the convolution re-packs its filters every call.
+    """
+    return weight.flip(2, 3).permute(0, 2, 3, 1).reshape(-1, weight.shape[1]).contiguous()
 
 
 def fused(model: nn.Module) -> nn.Module:
     """An inference copy of ``model``, in eval mode; an ``FCGN``'s backbone with each batch norm
-    folded into the convolution before it (torch.fx), in the weights' memory layout.
+    folded into the convolution before it (torch.fx), in the weights' memory layout, and its
+    heads run as one matrix product (``conv3x3_matrix``, bench figure 1d).
 
     The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in about
     0.6x the backbone's CPU time (MobileNetV2, one 320 px image, 2 threads: 13.6 against 22.5 ms,
@@ -284,6 +307,9 @@ def fused(model: nn.Module) -> nn.Module:
         conv = next(p for p in net.backbone.parameters() if p.ndim == 4)
         channels_last = conv.is_contiguous(memory_format=torch.channels_last)
         net.backbone = fuse(net.backbone).to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        with torch.no_grad():
+            net.heads_matrix = conv3x3_matrix(torch.cat([net.reg_head.weight, net.cls_head.weight]))
+            net.heads_bias = torch.cat([net.reg_head.bias, net.cls_head.bias])
     return net
 
 

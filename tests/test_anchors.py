@@ -20,6 +20,16 @@ def test_anchor_grid_order_and_values():
     assert a[-1].tolist() == pytest.approx([304, 304, 54, 54, -75])
 
 
+def test_the_table_built_once_per_grid_is_handed_out_as_copies():
+    config = AnchorConfig(size=48.0)
+    first = config.anchors((10, 10))
+    first[:, 2] = 0.0  # a caller writing into its anchors must not change the next caller's
+    again = config.anchors([10, 10])  # a list names the same grid
+    assert again[0].tolist() == pytest.approx([16, 16, 48, 48, 75])
+    assert config.anchors((2, 3)).shape == (36, 5)  # another grid, another table
+    assert AnchorConfig(size=54.0).anchors((10, 10))[0, 2] == 54  # another config, another table
+
+
 def test_anchor_grid_rectangular_is_width_by_height():
     a = AnchorConfig(size=48, angles=default_angles(4)).anchors((15, 20))  # 640 x 480 input
     assert a.shape == (15 * 20 * 4, 5)

@@ -84,6 +84,31 @@ def test_the_heads_run_as_one_convolution_and_give_what_each_gives_alone():
         np.testing.assert_allclose(out["logits"], flatten_anchors(model.cls_head(features), 6), atol=1e-5)
 
 
+def test_the_inference_copy_runs_the_heads_as_one_matrix_product_of_the_same_convolution():
+    from grasp_viz.network import conv3x3_matrix, fused
+
+    torch.manual_seed(0)
+    model = FCGN("mobilenet_v2", k=6).eval()
+    with torch.no_grad():
+        for head in (model.reg_head, model.cls_head):
+            head.weight.normal_(std=0.01)
+            head.bias.normal_()
+    fast = fused(model)
+    assert model.heads_matrix is None and fast.heads_matrix.shape == (42 * 9, 1280)
+    features = torch.rand(2, 1280, 3, 4)  # two images, a grid that is not square
+    with torch.no_grad():
+        for got, want in zip(fast.heads(features), model.heads(features)):
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+    # By hand: one filter whose only tap is the top-left one, weight 2, bias 1, reads the
+    # input one cell up and one left: output (y, x) = 2 f(y - 1, x - 1) + 1, and 1 on the
+    # first row and column, where that cell is padding.
+    weight = torch.zeros(1, 1, 3, 3)
+    weight[0, 0, 0, 0] = 2.0
+    f = torch.arange(12.0).view(1, 1, 3, 4)
+    out = torch.nn.functional.fold(conv3x3_matrix(weight) @ f.view(1, 1, 12), (3, 4), 3, padding=1) + 1
+    assert out[0, 0].tolist() == [[1, 1, 1, 1], [1, 1, 3, 5], [1, 9, 11, 13]]
+
+
 def test_head_init():
     torch.manual_seed(0)
     model = FCGN("resnet18", k=6)

@@ -284,8 +284,8 @@ def conv3x3_matrix(weight: Tensor) -> Tensor:
     Row ``o*9 + 3i + j`` holds tap ``(2 - i, 2 - j)`` of filter ``o``: ``fold`` adds column block
     ``(i, j)`` of the cell at ``(y, x)`` into output ``(y + i - 1, x + j - 1)``, so output
     ``(y, x)`` sums ``W[:, :, i', j'] f(y + i' - 1, x + j' - 1)`` over the taps -- the
-    convolution. On this project's CPU, MKL's matrix product beats oneDNN's convolution for a
-    10 x 10 map of 1280 channels by about 2x: the convolution re-packs its filters every call.
+    convolution. On this project's CPU the product and the fold took about half the time of
+    ``conv2d`` on MobileNetV2's 10 x 10 map of 1280 channels (bench figure 1d).
     """
     return weight.flip(2, 3).permute(0, 2, 3, 1).reshape(-1, weight.shape[1]).contiguous()
 

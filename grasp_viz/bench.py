@@ -92,7 +92,7 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     with torch.inference_mode():
         features = net.backbone(x)
         ta, tb = interleaved(lambda: net.heads(features), lambda: (net.reg_head(features), net.cls_head(features)), repeats)
-    rows.append(line("1d. heads: one product vs two convs", "one", ta, "two", tb))
+    rows.append(line("1d. heads: product vs two convs", "product", ta, "two convs", tb))
 
     # 2. matching on the GTs of every centre crop
     crops = [torch.from_numpy(center_crop(i.image, i.grasps)[1]).float() for i in items]

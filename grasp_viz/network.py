@@ -268,9 +268,7 @@ class FCGN(nn.Module):
         filters: the same function in one call, cheaper on a CPU than two (bench figure 1d).
         The inference copy (``fused``) runs that convolution as a matrix product and a fold."""
         if self.heads_matrix is not None:
-            b, c, h, w = features.shape
-            taps = self.heads_matrix @ features.reshape(b, c, h * w)  # (B, O*9, H'*W'): each filter tap at each cell
-            out = nn.functional.fold(taps, (h, w), 3, padding=1) + self.heads_bias.view(1, -1, 1, 1)
+            out = conv3x3_by_matrix(features, self.heads_matrix, self.heads_bias)
         else:
             out = nn.functional.conv2d(features, torch.cat([self.reg_head.weight, self.cls_head.weight]),
                                        torch.cat([self.reg_head.bias, self.cls_head.bias]), padding=1)
@@ -279,7 +277,7 @@ class FCGN(nn.Module):
 
 def conv3x3_matrix(weight: Tensor) -> Tensor:
     """The filters ``(O, C, 3, 3)`` of a 3x3 convolution (stride 1, zero padding 1) as the
-    ``(O*9, C)`` matrix that ``heads`` multiplies the features by.
+    ``(O*9, C)`` matrix that ``conv3x3_by_matrix`` multiplies the features by.
 
     Row ``o*9 + 3i + j`` holds tap ``(2 - i, 2 - j)`` of filter ``o``: ``fold`` adds column block
     ``(i, j)`` of the cell at ``(y, x)`` into output ``(y + i - 1, x + j - 1)``, so output
@@ -288,6 +286,14 @@ def conv3x3_matrix(weight: Tensor) -> Tensor:
     ``conv2d`` on MobileNetV2's 10 x 10 map of 1280 channels (bench figure 1d).
     """
     return weight.flip(2, 3).permute(0, 2, 3, 1).reshape(-1, weight.shape[1]).contiguous()
+
+
+def conv3x3_by_matrix(features: Tensor, matrix: Tensor, bias: Tensor) -> Tensor:
+    """``conv2d(features, weight, bias, padding=1)`` for ``matrix = conv3x3_matrix(weight)``:
+    ``(B, C, H, W)`` features, ``(O*9, C)`` matrix, ``(O,)`` bias -> ``(B, O, H, W)``."""
+    b, c, h, w = features.shape
+    taps = matrix @ features.reshape(b, c, h * w)  # (B, O*9, H*W): each filter tap at each cell
+    return nn.functional.fold(taps, (h, w), 3, padding=1) + bias.view(1, -1, 1, 1)
 
 
 def fused(model: nn.Module) -> nn.Module:

@@ -69,13 +69,21 @@ def test_head_channels_map_to_anchor_and_cell():
                 assert out["logits"][0, i].tolist() == [10.0 * a, 10.0 * a + 1]
 
 
-def test_the_heads_run_as_one_convolution_and_give_what_each_gives_alone():
+def model_with_random_heads() -> FCGN:
+    """A MobileNetV2 FCGN in eval mode whose heads hold random filters and biases (the init's
+    zero biases would hide a bias in the wrong place)."""
     torch.manual_seed(0)
     model = FCGN("mobilenet_v2", k=6).eval()
     with torch.no_grad():
         for head in (model.reg_head, model.cls_head):
             head.weight.normal_(std=0.01)
             head.bias.normal_()
+    return model
+
+
+def test_the_heads_run_as_one_convolution_and_give_what_each_gives_alone():
+    model = model_with_random_heads()
+    with torch.no_grad():
         seen = []
         model.backbone.register_forward_hook(lambda module, args, out: seen.append(out))
         out = model(torch.rand(2, 3, 64, 96))
@@ -85,14 +93,9 @@ def test_the_heads_run_as_one_convolution_and_give_what_each_gives_alone():
 
 
 def test_the_inference_copy_runs_the_heads_as_one_matrix_product_of_the_same_convolution():
-    from grasp_viz.network import conv3x3_matrix, fused
+    from grasp_viz.network import conv3x3_by_matrix, conv3x3_matrix, fused
 
-    torch.manual_seed(0)
-    model = FCGN("mobilenet_v2", k=6).eval()
-    with torch.no_grad():
-        for head in (model.reg_head, model.cls_head):
-            head.weight.normal_(std=0.01)
-            head.bias.normal_()
+    model = model_with_random_heads()
     fast = fused(model)
     assert model.heads_matrix is None and fast.heads_matrix.shape == (42 * 9, 1280)
     features = torch.rand(2, 1280, 3, 4)  # two images, a grid that is not square
@@ -105,7 +108,7 @@ def test_the_inference_copy_runs_the_heads_as_one_matrix_product_of_the_same_con
     weight = torch.zeros(1, 1, 3, 3)
     weight[0, 0, 0, 0] = 2.0
     f = torch.arange(12.0).view(1, 1, 3, 4)
-    out = torch.nn.functional.fold(conv3x3_matrix(weight) @ f.view(1, 1, 12), (3, 4), 3, padding=1) + 1
+    out = conv3x3_by_matrix(f, conv3x3_matrix(weight), torch.ones(1))
     assert out[0, 0].tolist() == [[1, 1, 1, 1], [1, 1, 3, 5], [1, 9, 11, 13]]
 
 

@@ -65,18 +65,21 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     items = cornell_items(dataset, dataset.ids)
     rows = []
 
-    # 1. predict end to end vs the backbone it runs, on the same image (its normalised centre
-    # crop), both in the memory layout predict uses
+    # 1. predict end to end vs the backbone it runs, on the same image (its centre crop: the
+    # pixels for the inference copy, which normalises in its first convolution, the normalised
+    # input for the trained backbone), both in the memory layout predict uses
     image = items[0].image
     crop = center_crop(image, items[0].grasps, items[0].scale, OUT_SIZE)[0]
-    x = ((to_tensor(crop)[None] - detector.net.mean) / detector.net.std).contiguous(memory_format=torch.channels_last)
+    pixels = torch.from_numpy(crop[None]).movedim(-1, -3)
+    x = ((to_tensor(crop)[None] - detector.model.mean) / detector.model.std).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
-        ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.net.backbone(x), repeats)
+        ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.net.backbone(pixels), repeats)
     rows.append(line("1. predict vs backbone (1 image)", "predict", ta, "backbone", tb))
-    # 1a. the backbone predict runs (batch norm folded, network.fused) vs the trained one
+    # 1a. the backbone predict runs (batch norms and normalisation folded, network.fused) vs the
+    # trained one on the normalised input
     with torch.inference_mode():
-        ta, tb = interleaved(lambda: detector.net.backbone(x), lambda: detector.model.backbone(x), repeats)
-    rows.append(line("1a. backbone: BN folded vs not", "folded", ta, "as trained", tb))
+        ta, tb = interleaved(lambda: detector.net.backbone(pixels), lambda: detector.model.backbone(x), repeats)
+    rows.append(line("1a. backbone: folded vs not", "folded", ta, "as trained", tb))
     # 1b. the same predict with the weights in the default (contiguous) layout
     plain = Detector(copy.deepcopy(detector.model).to(memory_format=torch.contiguous_format), detector.anchors, {})
     ta, tb = interleaved(lambda: detector.predict(image), lambda: plain.predict(image), repeats)
@@ -90,7 +93,7 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     # 1d. the heads as predict runs them (FCGN.heads of the inference copy: one matrix product) vs two
     net = detector.net
     with torch.inference_mode():
-        features = net.backbone(x)
+        features = net.backbone(pixels)
         ta, tb = interleaved(lambda: net.heads(features), lambda: (net.reg_head(features), net.cls_head(features)), repeats)
     rows.append(line("1d. heads: product vs two convs", "product", ta, "two convs", tb))
 

@@ -30,7 +30,6 @@ from grasp_viz.anchors import AnchorConfig
 from grasp_viz.augment import OUT_SIZE, center_transform, invert, warp_grasps, warp_image
 from grasp_viz.coder import decode
 from grasp_viz.cornell import check_regular_file
-from grasp_viz.data import to_tensor
 from grasp_viz.geometry import angle_difference, grasps_to_corners, jaccard
 from grasp_viz.network import FCGN, fused
 from grasp_viz.paths import MODEL_DIR
@@ -147,8 +146,9 @@ class Detector:
     anchors: AnchorConfig
     meta: dict  # the checkpoint's config, metrics and version, for display
     tta: bool = False  # test-time augmentation: scores are the views' votes (``vote``)
-    # What predict runs: ``model`` with its batch norms folded (``network.fused``), taken when the
-    # detector is made; a model whose weights change later needs a new Detector.
+    # What predict runs: ``model`` with its batch norms and input normalisation folded
+    # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
+    # weights change later needs a new Detector.
     net: torch.nn.Module = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -197,11 +197,11 @@ class Detector:
         views = tta_views((h, w)) if self.tta else [np.eye(2, 3)]  # the identity alone: no 8 maps to build
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
         # The first is the identity: the plain input, not resampled.
-        batch = to_tensor(np.stack([net_input] + [
-            cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST) for view in views[1:]]))
-        conv = next(p for p in self.net.parameters() if p.ndim == 4)  # the input follows the weights' layout
-        layout = torch.channels_last if conv.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
-        outputs = self.net(batch.to(conv.device).contiguous(memory_format=layout))
+        pixels = np.stack([net_input] + [
+            cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST) for view in views[1:]])
+        # (V, 3, H, W) uint8, the bytes as they are: the fused copy's first convolution converts
+        # and normalises them (network.PixelConv), in the weights' layout and on their device.
+        outputs = self.net(torch.from_numpy(pixels).movedim(-1, -3))
         outputs = {key: value.float().cpu() if torch.is_tensor(value) else value for key, value in outputs.items()}
         grasps, scores = decode_outputs(outputs, self.anchors)
         grasps, scores = grasps.double().numpy(), scores.double().numpy()  # (V, A, 5), (V, A)

@@ -215,7 +215,8 @@ class FCGN(nn.Module):
     """Fully convolutional grasp detector: backbone + sibling 3x3 regression / class heads.
 
     ``forward(images)`` takes ``(B, 3, H, W)`` RGB in [0, 1] (ImageNet normalisation is
-    applied inside) and returns raw outputs only, no loss, decoding or softmax:
+    applied inside; the inference copy, ``fused``, takes uint8 pixels) and returns raw outputs
+    only, no loss, decoding or softmax:
 
     * ``"deltas"``: ``(B, H'*W'*k, 5)``, the encoded ``(x, y, w, h, theta)`` offsets per anchor;
     * ``"logits"``: ``(B, H'*W'*k, 2)``; class 1 = graspable, class 0 = not graspable;
@@ -252,8 +253,10 @@ class FCGN(nn.Module):
         # A 1-channel batch would broadcast against the 3-channel mean and run silently.
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
-        # (x - mean) / std as one multiply-add: one pass over the input instead of two.
-        features = self.backbone(torch.addcmul(-self.mean / self.std, images, 1 / self.std))  # (B, C, H', W')
+        # (x - mean) / std as one multiply-add: one pass over the input instead of two. The
+        # inference copy has no mean: its first convolution normalises (``PixelConv``).
+        x = images if self.mean is None else torch.addcmul(-self.mean / self.std, images, 1 / self.std)
+        features = self.backbone(x)  # (B, C, H', W')
         h, w = features.shape[-2:]
         deltas, logits = self.heads(features)
         return {
@@ -296,9 +299,45 @@ def conv3x3_by_matrix(features: Tensor, matrix: Tensor, bias: Tensor) -> Tensor:
     return nn.functional.fold(taps, (h, w), 3, padding=1) + bias.view(1, -1, 1, 1)
 
 
+class PixelConv(nn.Module):
+    """A backbone's first convolution run on raw pixels (``fused``): ``(B, 3, H, W)`` uint8 ->
+    what ``conv`` gives on the ImageNet-normalised, zero-padded input ``(x / 255 - mean) / std``.
+
+    The normalisation is affine per channel, so it folds into the filters, ``w / (255 std)``,
+    and the bias, ``b - sum(w mean / std)``. Zero padding of the normalised input is the pixel
+    value ``255 mean``: it is written around the float copy the pixels are converted into, and
+    the convolution runs unpadded. One pass over the input instead of three (to float, to
+    [0, 1], normalised).
+    """
+
+    def __init__(self, conv: nn.Conv2d, mean: Tensor, std: Tensor):
+        super().__init__()
+        if not isinstance(conv, nn.Conv2d) or conv.padding_mode != "zeros" or isinstance(conv.padding, str) or conv.in_channels != 3:
+            raise ValueError(f"cannot fold the input normalisation into {conv}")
+        scale, shift = (1 / (255 * std)).view(1, 3, 1, 1), (mean / std).view(1, 3, 1, 1)
+        bias = conv.bias if conv.bias is not None else conv.weight.new_zeros(conv.out_channels)
+        self.weight = nn.Parameter(conv.weight * scale, requires_grad=False)
+        self.bias = nn.Parameter(bias - (conv.weight * shift).sum((1, 2, 3)), requires_grad=False)
+        self.register_buffer("fill", 255 * mean.view(1, 3, 1, 1))
+        self.stride, self.padding, self.dilation, self.groups = conv.stride, conv.padding, conv.dilation, conv.groups
+
+    def forward(self, pixels: Tensor) -> Tensor:
+        if pixels.dtype != torch.uint8:  # floats in [0, 1] would run, 255 times too dark
+            raise TypeError(f"the inference copy takes uint8 pixels, got {pixels.dtype}")
+        b, c, h, w = pixels.shape
+        (py, px), weight = self.padding, self.weight
+        layout = torch.channels_last if weight.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+        x = torch.empty(b, c, h + 2 * py, w + 2 * px, device=weight.device, memory_format=layout)
+        x[:, :, py:py + h, px:px + w] = pixels
+        x[:, :, :py], x[:, :, py + h:] = self.fill, self.fill
+        x[:, :, :, :px], x[:, :, :, px + w:] = self.fill, self.fill
+        return nn.functional.conv2d(x, weight, self.bias, self.stride, 0, self.dilation, self.groups)
+
+
 def fused(model: nn.Module) -> nn.Module:
-    """An inference copy of ``model``, in eval mode; an ``FCGN``'s backbone with each batch norm
-    folded into the convolution before it (torch.fx), in the weights' memory layout, and its
+    """An inference copy of ``model``, in eval mode; for an ``FCGN``: its backbone with each
+    batch norm folded into the convolution before it (torch.fx) and the input normalisation
+    into the first (``PixelConv``: it takes uint8 pixels), in the weights' memory layout, and its
     heads run as one matrix product (``conv3x3_matrix``, bench figure 1d).
 
     The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in about
@@ -312,10 +351,16 @@ def fused(model: nn.Module) -> nn.Module:
     if isinstance(net, FCGN):
         conv = next(p for p in net.backbone.parameters() if p.ndim == 4)
         channels_last = conv.is_contiguous(memory_format=torch.channels_last)
-        net.backbone = fuse(net.backbone).to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        backbone = fuse(net.backbone)
+        # The input's one user is the first convolution (conv1, features.0.0): it normalises.
+        (user,) = next(n for n in backbone.graph.nodes if n.op == "placeholder").users
+        parent, _, name = user.target.rpartition(".")
         with torch.no_grad():
+            setattr(backbone.get_submodule(parent), name, PixelConv(backbone.get_submodule(user.target), net.mean, net.std))
             net.heads_matrix = conv3x3_matrix(torch.cat([net.reg_head.weight, net.cls_head.weight]))
             net.heads_bias = torch.cat([net.reg_head.bias, net.cls_head.bias])
+        net.backbone = backbone.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        net.mean = net.std = None
     return net
 
 

@@ -42,6 +42,20 @@ def test_predict_maps_the_centre_crop_back_to_image_pixels():
     assert p.inside.sum() == 384
 
 
+def test_predict_computes_what_the_trained_model_computes_on_the_normalised_crop():
+    # predict runs an inference copy: batch norms, the input normalisation and the heads folded
+    # (network.fused). The shipped model's own outputs on its [0, 1] input are the reference.
+    from grasp_viz.data import to_tensor
+
+    detector = Detector.load()
+    image = open_cornell(DEMO_ROOT).load_image("pcd0003")
+    with torch.no_grad():
+        out = detector.model(to_tensor(image[80:400, 160:480])[None])  # the centre 320 crop of 640 x 480
+    p = detector.predict(image)
+    np.testing.assert_allclose(p.deltas, out["deltas"][0].double(), atol=1e-4)
+    np.testing.assert_allclose(p.scores, out["logits"][0].softmax(-1)[:, 1].double(), atol=1e-5)
+
+
 def test_full_image_runs_fully_convolutionally():
     image = open_cornell(DEMO_ROOT).load_image("pcd0000")
     p = zero_delta_detector().predict(image, full_image=True)
@@ -172,17 +186,18 @@ def test_vote_rewards_the_grasp_every_view_finds():
 
 
 class BrightCells(torch.nn.Module):
-    """A stand-in network: every anchor's P(graspable) is its cell's mean brightness; no offsets."""
+    """A stand-in network: every anchor's P(graspable) is its cell's mean brightness; no offsets.
+    Like the inference copy that predict runs, it takes uint8 pixels."""
 
     def __init__(self, k=6):
         super().__init__()
-        self.k, self.weight = k, torch.nn.Parameter(torch.zeros(1, 1, 1, 1))  # a conv weight for the layout
+        self.k = k
 
-    def forward(self, x):
-        cells = torch.nn.functional.avg_pool2d(x.mean(1, keepdim=True), 32)  # (B, 1, 10, 10)
+    def forward(self, pixels):
+        cells = torch.nn.functional.avg_pool2d(pixels.float().mean(1, keepdim=True) / 255, 32)  # (B, 1, 10, 10)
         p = cells.flatten(1).repeat_interleave(self.k, 1).clamp(1e-4, 1 - 1e-4)  # (B, 600)
         logits = torch.stack([torch.zeros_like(p), torch.log(p / (1 - p))], -1)
-        return {"deltas": torch.zeros(len(x), p.shape[1], 5), "logits": logits, "grid": (10, 10)}
+        return {"deltas": torch.zeros(len(pixels), p.shape[1], 5), "logits": logits, "grid": (10, 10)}
 
 
 def test_tta_maps_every_view_back_onto_the_plain_input():

@@ -221,12 +221,33 @@ def test_the_fused_inference_copy_gives_the_same_outputs_without_batch_norms(bac
             m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
             m.weight.data.uniform_(0.5, 1.5), m.bias.data.uniform_(-0.2, 0.2)
     model.eval()
-    x = torch.rand(2, 3, 96, 128)
-    fast = fused(model)
-    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
-    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original untouched
+    pixels = torch.randint(0, 256, (2, 3, 96, 128), dtype=torch.uint8)
+    for layout in (torch.contiguous_format, torch.channels_last):  # channels-last: as Detector runs it
+        fast = fused(model.to(memory_format=layout))
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+        assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original untouched
+        with torch.no_grad():
+            a, b = model(pixels.float() / 255), fast(pixels)  # the copy takes the pixels: it normalises
+            # The features too: the heads' small initial weights would hide their differences.
+            features = model.backbone((pixels.float() / 255 - model.mean) / model.std)
+            torch.testing.assert_close(fast.backbone(pixels), features, rtol=1e-3, atol=1e-3)
+        assert a["grid"] == b["grid"] == (3, 4)
+        for key in ("deltas", "logits"):
+            torch.testing.assert_close(b[key], a[key], rtol=1e-3, atol=1e-3)  # float32 sums in another order: 2e-4 seen through resnet50
+    with pytest.raises(TypeError, match="uint8"):  # floats in [0, 1] would run 255 times too dark
+        fast(pixels.float() / 255)
+
+
+def test_the_first_convolution_normalises_raw_pixels_and_pads_with_the_mean():
+    from grasp_viz.network import PixelConv
+
+    # By hand: mean 0.2 and std 1/255 normalise pixel p to p - 51, and the padding to 0. One
+    # filter whose only tap is the top-left one on channel 0, weight 2, bias 1: output (y, x) =
+    # 2 (p(y - 1, x - 1) - 51) + 1, and 1 on the first row and column, where that is padding.
+    conv = torch.nn.Conv2d(3, 1, 3, padding=1)
     with torch.no_grad():
-        a, b = model(x), fast(x)
-    assert a["grid"] == b["grid"] == (3, 4)
-    for key in ("deltas", "logits"):
-        torch.testing.assert_close(b[key], a[key], rtol=1e-3, atol=1e-3)  # float32 sums in another order: 2e-4 seen through resnet50
+        conv.weight.zero_(), conv.weight[0, 0, 0, 0].fill_(2.0), conv.bias.fill_(1.0)
+    pixels = torch.zeros(1, 3, 2, 2, dtype=torch.uint8)
+    pixels[0, 0] = torch.tensor([[100, 52], [51, 255]])
+    folded = PixelConv(conv, torch.full((3,), 0.2), torch.full((3,), 1 / 255))
+    torch.testing.assert_close(folded(pixels)[0, 0], torch.tensor([[1.0, 1.0], [1.0, 99.0]]), rtol=0, atol=1e-4)

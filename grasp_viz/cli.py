@@ -258,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--rank-loss", type=float, metavar="WEIGHT",
                        help="add a listwise ranking term: a softmax over each image's anchors, its positives the "
                        "target (not the paper's; 0: off)")
+        p.add_argument("--quality-target", action="store_true", default=None,
+                       help="a positive's class target is its decoded box's Jaccard with its GT, not 1 (not the paper's)")
         p.add_argument("--anchor-offset", type=float, metavar="DEG",
                        help="turn the anchor angles (90/k puts 0 and 90 deg at bin centres; the paper: 0)")
         p.add_argument("--max-shift", type=float, help="augmentation: crop shift in px (paper: 50)")

@@ -16,16 +16,28 @@ positives: the cross-entropy of "the top-1 is a positive" under a softmax over t
 anchors. The paper's loss scores each anchor on its own; the benchmark takes one anchor per
 image, and on Cornell the right grasp is among the top 3 far more often than it is the top 1
 (model/README.md).
+
+Optionally (``quality``; not the paper's) a positive's classification target is not 1 but the
+Jaccard index q of its decoded box with its GT (the current model's box, not differentiated):
+
+    CE_i = -(q_i log p_i + (1 - q_i) log(1 - p_i))   for i in pos,
+
+so that P(graspable) tells a well-regressed candidate from a poor one in the same cell, as
+IoU-aware scores do (Varifocal Loss, Zhang et al. 2021; Quality Focal Loss, Li et al. 2020; here
+without their focal weights). The paper ranks by a score that knows nothing of the box it
+ranks; on Cornell most top-1 failures are boxes 10-25 px beside a GT with Jaccard below 25 %.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.coder import decode, encode
 from grasp_viz.matching import UNMATCHED, match
+from grasp_viz.geometry import jaccard
 from grasp_viz.metric import is_correct
 
 ALPHA = 10.0  # weight of the regression term (the paper's alpha)
@@ -95,6 +107,28 @@ def not_wrong(outputs: dict, gts: list[torch.Tensor], config: AnchorConfig, cand
     return out.to(candidates.device)
 
 
+def box_quality(outputs: dict, gts: list[torch.Tensor], matches: torch.Tensor, config: AnchorConfig) -> torch.Tensor:
+    """``(B, A)`` float32: at each positive anchor the Jaccard index of its box, as the current
+    model decodes it (detached), with its matched GT; 0 at the other anchors.
+
+    Args:
+        outputs: ``FCGN.forward``'s, with ``"deltas" (B, A, 5)`` and ``"grid"``.
+        gts: B tensors ``(G_b, 5)``; matches: ``(B, A)`` from ``targets``.
+    """
+    anchors = config.anchors(outputs["grid"]).to(outputs["deltas"].device)
+    boxes = decode(anchors, outputs["deltas"].detach(), config.k).float().cpu().numpy()  # (B, A, 5)
+    matches = matches.cpu()
+    out = torch.zeros(matches.shape)
+    for b, g in enumerate(gts):
+        index = torch.nonzero(matches[b] != UNMATCHED).squeeze(1)
+        if len(index):
+            matched = matches[b, index].numpy()
+            pair = np.zeros((len(index), len(g)), dtype=bool)
+            pair[np.arange(len(index)), matched] = True  # only each box with its own GT
+            out[b, index] = torch.from_numpy(jaccard(boxes[b, index.numpy()], g.cpu().numpy(), pair)[pair]).float()
+    return out.to(outputs["deltas"].device)
+
+
 def rank_loss(score: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
     """``L_rank`` of the module docstring: ``score`` ``(B, A)`` logit margins, ``positive``
     ``(B, A)`` bool; 0 (with a gradient path) when no image has a positive."""
@@ -107,7 +141,8 @@ def rank_loss(score: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
 
 
 def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
-              ignore: torch.Tensor | None = None, rank_weight: float = 0.0) -> dict[str, torch.Tensor]:
+              ignore: torch.Tensor | None = None, rank_weight: float = 0.0,
+              quality: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Eq. (3)-(5) on the network's raw outputs.
 
     Args:
@@ -115,6 +150,8 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
         matches: ``(B, A)`` from ``targets``; target_deltas: ``(B, A, 5)``.
         ignore: ``(B, A)`` bool anchors left out of the mining (``not_wrong``); ``None``: the paper's.
         rank_weight: weight of the listwise ranking term ``rank_loss`` (0: the paper's loss).
+        quality: ``(B, A)`` the positives' classification targets (``box_quality``); ``None``: 1,
+            the paper's.
     Returns:
         ``{"loss", "cls", "reg", "rank"}`` scalars (``loss = cls + ALPHA * reg + rank_weight * rank``)
         and ``"positives"``. With no positive in the batch the loss is 0 (finite), as no
@@ -122,8 +159,12 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
     """
     logits, deltas = outputs["logits"], outputs["deltas"]
     positive = matches != UNMATCHED  # (B, A)
-    ce = F.cross_entropy(logits.flatten(0, 1), positive.flatten().long(), reduction="none")
-    ce = ce.view_as(positive)  # (B, A)
+    if quality is None:
+        target = positive.flatten().long()
+    else:  # a positive is graspable with probability q; a negative with 0, as in the paper
+        q = torch.where(positive, quality, 0.0).flatten()
+        target = torch.stack([1 - q, q], dim=1)
+    ce = F.cross_entropy(logits.flatten(0, 1), target, reduction="none").view_as(positive)  # (B, A)
     with torch.no_grad():
         score = logits[..., 1] - logits[..., 0]  # monotone in P(graspable)
     negative = hard_negatives(score, positive, ignore=ignore)

@@ -39,7 +39,7 @@ from grasp_viz.data import GraspDataset, collate, cornell_items, image_hash
 from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint, resolve_device
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
-from grasp_viz.loss import NEG_POS_RATIO, fcgn_loss, hard_negatives, not_wrong, targets
+from grasp_viz.loss import NEG_POS_RATIO, box_quality, fcgn_loss, hard_negatives, not_wrong, targets
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN, load_imagenet
 from grasp_viz.paths import DEMO_ROOT
@@ -82,6 +82,9 @@ class TrainConfig:
     # Weight of a listwise ranking term (loss.rank_loss: a softmax over each image's anchors,
     # the positives as the target) beside eqs. (3)-(5); 0: the paper's loss.
     rank_loss: float = 0.0
+    # A positive's classification target is its decoded box's Jaccard with its GT, not 1
+    # (loss.box_quality: an IoU-aware score; not the paper's).
+    quality_target: bool = False
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
@@ -311,7 +314,8 @@ def train(cfg: TrainConfig) -> Path:
             positive = matches != UNMATCHED
             score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
             ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
-        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss)
+        quality = box_quality(outputs, gts, matches, anchors) if cfg.quality_target else None
+        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss, quality)
         if not all_agree(torch.isfinite(losses["loss"]), world):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)

@@ -141,3 +141,50 @@ def test_rank_loss_without_positives_is_a_finite_zero():
     assert out["rank"].item() == 0.0 and out["loss"].item() == 0.0
     out["loss"].backward()
     assert torch.isfinite(logits.grad).all()
+
+
+def test_box_quality_is_each_positives_jaccard_with_its_own_gt():
+    from grasp_viz.coder import encode
+    from grasp_viz.loss import box_quality
+
+    # Two GTs of one image, in cells (3, 3) and (6, 6). The first positive's box decodes onto its
+    # GT exactly (Jaccard 1); the second's is its GT moved by half its width along its own
+    # axis (theta 0): intersection w/2 x h, union 3/2 w h, Jaccard 1/3.
+    gts = [torch.tensor([[100.0, 100, 40, 20, 15.0], [200.0, 200, 40, 20, 0.0]])]
+    matches, _ = targets(gts, (10, 10), CONFIG)
+    first, second = torch.nonzero(matches[0] != UNMATCHED).squeeze(1).tolist()
+    assert matches[0, first] == 0 and matches[0, second] == 1
+    anchors = CONFIG.anchors((10, 10))
+    out = {"grid": (10, 10), "deltas": torch.zeros(1, 600, 5)}
+    out["deltas"][0, first] = encode(anchors[[first]], gts[0][[0]], CONFIG.k)[0]
+    out["deltas"][0, second] = encode(anchors[[second]], torch.tensor([[220.0, 200, 40, 20, 0]]), CONFIG.k)[0]
+    q = box_quality(out, gts, matches, CONFIG)
+    assert q[0, first].item() == pytest.approx(1.0, abs=1e-4)
+    assert q[0, second].item() == pytest.approx(1 / 3, abs=1e-4)
+    assert q.count_nonzero() == 2  # 0 at every other anchor
+
+
+def test_quality_targets_soften_only_the_positives():
+    # 1 image, 8 anchors, anchor 0 positive with quality q = 0.25, logit margin m at the
+    # positive: its soft CE is -(q log s(m) + (1 - q) log(1 - s(m))); at m = log(q / (1 - q)),
+    # where P(graspable) = q, its gradient is 0. Negatives keep target 0.
+    q, m = 0.25, math.log(0.25 / 0.75)
+    logits = torch.zeros(1, 8, 2)
+    logits[0, 0, 1] = m
+    logits.requires_grad_(True)
+    matches = torch.full((1, 8), UNMATCHED)
+    matches[0, 0] = 0
+    quality = torch.zeros(1, 8)
+    quality[0, 0] = q
+    quality[0, 5] = 0.9  # not a positive: ignored
+    zeros = torch.zeros(1, 8, 5)
+    out = fcgn_loss({"logits": logits, "deltas": zeros}, matches, zeros, quality=quality)
+    sigmoid = 1 / (1 + math.exp(-m))
+    positive_ce = -(q * math.log(sigmoid) + (1 - q) * math.log(1 - sigmoid))
+    assert out["cls"].item() == pytest.approx(positive_ce + 3 * math.log(2))
+    out["loss"].backward()
+    assert logits.grad[0, 0].abs().max().item() == pytest.approx(0.0, abs=1e-6)
+    # quality 1 at the positive is the paper's loss
+    ones = torch.ones(1, 8)
+    paper = fcgn_loss({"logits": logits.detach(), "deltas": zeros}, matches, zeros)
+    assert fcgn_loss({"logits": logits.detach(), "deltas": zeros}, matches, zeros, quality=ones)["cls"].item() == pytest.approx(paper["cls"].item())

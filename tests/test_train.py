@@ -227,6 +227,22 @@ def test_the_ranking_term_is_wired_into_training(tmp_path):
     assert ranked["loss"] == pytest.approx(first["loss"] + 2.5 * ranked["rank"])
 
 
+def test_the_quality_target_is_wired_into_training(tmp_path):
+    from grasp_viz.cli import main
+
+    histories = {}
+    for name, flag in (("paper", []), ("quality", ["--quality-target"])):
+        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+                     "--val-fraction", "0", "--no-progress", *flag, "--out", str(tmp_path / name)]) == 0
+        last = torch.load(tmp_path / name / "last.pt", weights_only=True)
+        assert last["config"]["quality_target"] is (name == "quality")
+        histories[name] = last["history"]
+    # step 1 starts from the same weights and batch: untrained heads decode to the anchors, whose
+    # Jaccard with their GTs is under 1, so only the positives' class targets differ
+    paper, quality = histories["paper"][0], histories["quality"][0]
+    assert quality["reg"] == pytest.approx(paper["reg"]) and quality["cls"] != pytest.approx(paper["cls"])
+
+
 # 15 deg = 90/k: every GT but one exactly at an anchor's angle gets a second anchor (at most 1
 # more); 16 px = half a cell: every centre inside the grid's edge gets 1 to 3 more.
 @pytest.mark.parametrize("option, near, most", [("border_positives", 15, 2), ("cell_positives", 16, 4)])

@@ -36,8 +36,8 @@ import torch.nn.functional as F
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.coder import decode, encode
-from grasp_viz.matching import UNMATCHED, match
 from grasp_viz.geometry import jaccard
+from grasp_viz.matching import UNMATCHED, match
 from grasp_viz.metric import is_correct
 
 ALPHA = 10.0  # weight of the regression term (the paper's alpha)

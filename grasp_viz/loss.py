@@ -86,6 +86,13 @@ def hard_negatives(score: torch.Tensor, positive: torch.Tensor, ratio: int = NEG
     return (rank < keep) & ~out
 
 
+def decoded_boxes(outputs: dict, config: AnchorConfig) -> np.ndarray:
+    """``(B, A, 5)`` float32: every anchor's box as the current model decodes it (detached),
+    in input pixels, for the rectangle work that ``not_wrong`` and ``box_quality`` do."""
+    anchors = config.anchors(outputs["grid"]).to(outputs["deltas"].device)
+    return decode(anchors, outputs["deltas"].detach(), config.k).float().cpu().numpy()
+
+
 def not_wrong(outputs: dict, gts: list[torch.Tensor], config: AnchorConfig, candidates: torch.Tensor) -> torch.Tensor:
     """``(B, A)`` bool: the ``candidates`` whose box, as the current model decodes it, passes the
     rectangle metric against some GT of their image (Jaccard > 25 %, angle < 30 deg).
@@ -97,8 +104,7 @@ def not_wrong(outputs: dict, gts: list[torch.Tensor], config: AnchorConfig, cand
     positive and negative IoU thresholds of IoU-matched detectors, they are neither positive
     nor negative. ``candidates`` (e.g. the hardest few per image) keeps the polygon work small.
     """
-    anchors = config.anchors(outputs["grid"]).to(outputs["deltas"].device)
-    boxes = decode(anchors, outputs["deltas"].detach(), config.k).float().cpu().numpy()  # (B, A, 5)
+    boxes = decoded_boxes(outputs, config)
     out = torch.zeros(candidates.shape, dtype=torch.bool)
     for b, g in enumerate(gts):
         index = torch.nonzero(candidates[b].cpu()).squeeze(1)
@@ -115,8 +121,7 @@ def box_quality(outputs: dict, gts: list[torch.Tensor], matches: torch.Tensor, c
         outputs: ``FCGN.forward``'s, with ``"deltas" (B, A, 5)`` and ``"grid"``.
         gts: B tensors ``(G_b, 5)``; matches: ``(B, A)`` from ``targets``.
     """
-    anchors = config.anchors(outputs["grid"]).to(outputs["deltas"].device)
-    boxes = decode(anchors, outputs["deltas"].detach(), config.k).float().cpu().numpy()  # (B, A, 5)
+    boxes = decoded_boxes(outputs, config)
     matches = matches.cpu()
     out = torch.zeros(matches.shape)
     for b, g in enumerate(gts):

@@ -5,9 +5,7 @@ Chromium is Debian's (``apt-get install chromium``), driven by Playwright with
 without it.
 """
 
-import contextlib
 import io
-import os
 import re
 import shutil
 import threading
@@ -16,11 +14,9 @@ import time
 import numpy as np
 import pytest
 import torch
-import viser
 from PIL import Image
 
 from grasp_viz.anchors import AnchorConfig
-from grasp_viz.app import App
 from grasp_viz.app.teach import TeachPanel
 from grasp_viz.detector import Detector
 from grasp_viz.network import FCGN
@@ -28,73 +24,13 @@ from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries
 from grasp_viz.view import handle_points, hits, shown_predictions
 
-CHROMIUM = shutil.which("chromium")
-
-
-def wait_for(condition, timeout=60.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if condition():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def untrained_detector():
-    torch.manual_seed(0)
-    return Detector(FCGN().eval(), AnchorConfig(), {})
+from apptools import RawTab, browser_page, raw_tabs, running, untrained_detector, wait_for
 
 
 @pytest.fixture(scope="module")
 def app():
     with running(Session(open_entries(DEMO_ROOT), untrained_detector())) as app:
         yield app
-
-
-@pytest.fixture(scope="module")
-def browser():
-    """One headless Chromium for the module (Playwright's sync API allows one at a time)."""
-    if CHROMIUM is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium is not installed (apt-get install -y chromium)")
-        pytest.skip("chromium is not installed")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                    args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-        yield browser
-        browser.close()
-
-
-@contextlib.contextmanager
-def browser_page(browser, app):
-    """A page on the app, connected and rendered once."""
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(f"http://127.0.0.1:{app.server.get_port()}")
-    page.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=60000)
-    wait_for(lambda: any(t.shown for t in app.tabs.values()), what="the first render")
-    yield page
-    page.close()
-
-
-@contextlib.contextmanager
-def running(session, score=False, compare=None):
-    """The app's threads as ``serve`` runs them (the background scorer only with ``score``;
-    ``compare``: model B's session), stopped and joined at the end."""
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    app = App(server, session, compare=compare)
-    threads = [threading.Thread(target=target, daemon=True)
-               for target in (app.run, app.retrain.watch, *([app.score_all] if score else []))]
-    for thread in threads:
-        thread.start()
-    try:
-        yield app
-    finally:
-        app.stop()
-        for thread in threads:
-            thread.join(60)
-        server.stop()
 
 
 @pytest.fixture(scope="module")
@@ -406,92 +342,6 @@ def test_a_killed_retrain_is_reported_and_keeps_the_model(tmp_path, browser):
 
 
 # --- trust: isolation, identity, errors told, clients checked (issue 11) ------------------
-
-class RawTab:
-    """A tab without a browser: a raw websocket client that speaks viser's protocol (msgpack
-    messages, the ``viser-v<version>`` subprotocol), as a script or another site could."""
-
-    def __init__(self, app, origin=None):
-        import msgspec
-        from websockets.sync.client import connect
-
-        self.msgpack = msgspec.msgpack
-        headers = {"Origin": origin} if origin else {}
-        self.ws = connect(f"ws://127.0.0.1:{app.server.get_port()}", subprotocols=[f"viser-v{viser.__version__}"],
-                          additional_headers=headers, max_size=None, open_timeout=10)
-        self.closed = threading.Event()
-        self.close_code = None
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self):
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            while True:
-                self.ws.recv()
-        except ConnectionClosed as closed:
-            self.close_code = closed.rcvd.code if closed.rcvd else None
-        finally:
-            self.closed.set()
-
-    def send(self, message: dict) -> None:
-        self.ws.send(self.msgpack.encode(message))
-
-    def open(self):
-        """Say hello as the viewer does: its first camera message makes it a client."""
-        self.send({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [320.0, 240.0, -1200.0],
-                   "fov": 0.8, "near": 1.0, "far": 12000.0, "image_height": 800, "image_width": 1280,
-                   "look_at": [320.0, 240.0, 0.0], "up_direction": [0.0, -1.0, 0.0]})
-        return self
-
-    def set(self, handle, value) -> None:
-        """A GuiUpdateMessage for ``handle``, with any value at all."""
-        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {"value": value}})
-
-    def close(self):
-        self.ws.close()
-
-
-@contextlib.contextmanager
-def raw_tabs(app, count):
-    """``count`` connected raw tabs, each rendered once, as ``Tab`` objects of the app."""
-    before = set(app.tabs)
-    clients = [RawTab(app).open() for _ in range(count)]
-    wait_for(lambda: len(set(app.tabs) - before) == count and all(app.tabs[c].shown for c in set(app.tabs) - before),
-             what="the raw tabs' first render")
-    tabs = [app.tabs[c] for c in sorted(set(app.tabs) - before)]
-    try:
-        yield tabs
-    finally:
-        for client in clients:
-            client.close()
-
-
-@pytest.fixture
-def told(monkeypatch):
-    """Every notification the app sends: (client id, title, body, is an error)."""
-    said = []
-    original = App.tell
-
-    def tell(self, client_id, title, body, error=True):
-        said.append((client_id, title, body, error))
-        original(self, client_id, title, body, error)
-    monkeypatch.setattr(App, "tell", tell)
-    return said
-
-
-@pytest.fixture
-def labelled(tmp_path, request):
-    """The app on the demo set with a label store, its threads running (the background
-    scorer too, for a test marked ``scoring``)."""
-    from grasp_viz.cornell import open_cornell
-    from grasp_viz.labels import LabelStore
-
-    store = LabelStore(tmp_path / "labels", open_cornell(DEMO_ROOT))
-    score = request.node.get_closest_marker("scoring") is not None
-    with running(Session(open_entries(DEMO_ROOT), untrained_detector(), labels=store), score=score) as app:
-        yield app, store
-
 
 def test_an_error_drawing_one_tab_is_told_to_it_and_the_others_keep_working(labelled, told, monkeypatch):
     app, _ = labelled

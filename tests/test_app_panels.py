@@ -6,7 +6,7 @@ import zipfile
 
 import numpy as np
 
-from test_app import RawTab, browser, browser_page, labelled, raw_tabs, running, told, untrained_detector, wait_for  # noqa: F401
+from apptools import RawTab, browser_page, raw_tabs, running, untrained_detector, wait_for
 
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries

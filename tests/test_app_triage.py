@@ -3,7 +3,7 @@
 import json
 import time
 
-from test_app import RawTab, running, untrained_detector, wait_for
+from apptools import RawTab, running, untrained_detector, wait_for
 
 from grasp_viz.cornell import open_cornell
 from grasp_viz.gallery import GAP, TILE

@@ -358,7 +358,7 @@ def test_the_app_shows_a_jacquard_roots_labels_and_edits_them(jacquard_root, tmp
     entries = open_entries(root)
     data = open_cornell(root)
     assert all(e.pos is not None for e in entries) and [e.id for e in entries] == data.ids
-    from test_app import raw_tabs, running, untrained_detector, wait_for
+    from apptools import raw_tabs, running, untrained_detector, wait_for
 
     store = LabelStore(tmp_path / "labels", data)
     with running(Session(entries, untrained_detector(), labels=store)) as app, raw_tabs(app, 1) as (tab,):

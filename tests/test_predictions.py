@@ -97,7 +97,7 @@ def test_corners_may_start_on_either_jaw(tmp_path):
 
 
 def test_the_app_shows_and_scores_another_detectors_predictions(tmp_path):
-    from test_app import raw_tabs, running, untrained_detector, wait_for
+    from apptools import raw_tabs, running, untrained_detector, wait_for
 
     from grasp_viz.session import Session, open_entries
 

@@ -117,8 +117,11 @@ def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
+    import numpy as np
+
     from grasp_viz.compare import Comparison, is_predictions_file
     from grasp_viz.data import cornell_items
+    from grasp_viz.labels import LabelStore
     from grasp_viz.train import TrainConfig, split_ids
 
     dataset = open_cornell(args.dataset)
@@ -127,7 +130,16 @@ def cmd_eval(args: argparse.Namespace) -> None:
         cfg = TrainConfig(dataset=args.dataset, split=args.split, fold=args.fold, folds=args.folds,
                           objects=args.objects, seed=args.seed, val_fraction=0)
         ids = split_ids(cfg, ids)[2]
-    items = cornell_items(dataset, ids)
+    store = None
+    if args.labels is not None:  # a mistyped path must not score the dataset's labels silently
+        if not args.labels.is_dir():
+            raise ValueError(f"--labels {args.labels}: no such directory (the labels directory serve writes)")
+        store = LabelStore(args.labels, dataset)
+    items = cornell_items(dataset, ids, store)
+    if store is not None:
+        changed = sum(not np.array_equal(item.grasps, dataset[item.id].pos) for item in items)
+        print(f"grasp-viz eval: scored against the corrected labels in {args.labels} "
+              f"({changed} of {len(items)} images changed)", file=sys.stderr)
     result = evaluation(args, dataset, items, args.checkpoint, args.predictions)
     if args.compare is None:
         print(json.dumps(result.to_json(), indent=1) if args.json else result.report())
@@ -306,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also score model B, a checkpoint or a predictions .json, and compare them image by image "
                    "(fixed / broken by B, Tables I and II of both, sign test)")
     p.add_argument("--full-image", action="store_true", help="run on the whole image, not the centre 320 crop")
+    p.add_argument("--labels", type=Path, help="score against the positives corrected in the tool (the labels "
+                   "directory serve writes), not the dataset's")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     device_option(p)
     tta_option(p)

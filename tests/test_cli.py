@@ -327,3 +327,28 @@ def test_bench_scale_opens_scores_and_reopens_from_the_cache(checkpoint, capsys)
     assert "7. scale, 40 images" in out and "scoring" in out and "over 3" in out
     assert "network runs 0; the 40 images at those rates" in out  # the reopen read every result back
     assert "resident memory:" in out
+
+
+def test_eval_scores_against_the_labels_corrected_in_the_tool(checkpoint, tmp_path, capsys):
+    from grasp_viz.cornell import open_cornell
+    from grasp_viz.detector import Detector
+    from grasp_viz.labels import LabelStore
+
+    assert main(["eval", "--checkpoint", str(checkpoint), "--json"]) == 0
+    before = json.loads(capsys.readouterr().out)
+    failed = before["failures"][0]
+    dataset = open_cornell(DEMO_ROOT)
+    original = (DEMO_ROOT / f"{failed}cpos.txt").read_bytes()
+    top1 = Detector.load(checkpoint).predict(dataset.load_image(failed)).top1()
+    LabelStore(tmp_path / "labels", dataset).add(failed, top1)  # the tool's "add label" on the top-1
+    assert main(["eval", "--checkpoint", str(checkpoint), "--json", "--labels", str(tmp_path / "labels")]) == 0
+    out = capsys.readouterr()
+    after = json.loads(out.out)
+    # that image, and only it, is now right: one more of the 30
+    assert after["failures"] == [id for id in before["failures"] if id != failed]
+    assert after["accuracy"] == pytest.approx(before["accuracy"] + 1 / before["images"])
+    assert "(1 of 30 images changed)" in out.err
+    assert (DEMO_ROOT / f"{failed}cpos.txt").read_bytes() == original  # the dataset is untouched
+    # a mistyped directory is an error, not a silent score on the dataset's own labels
+    assert main(["eval", "--checkpoint", str(checkpoint), "--labels", str(tmp_path / "nowhere")]) == 2
+    assert "--labels" in capsys.readouterr().err

@@ -174,6 +174,15 @@ def test_counts_below_one_are_refused_up_front(name, tmp_path):
     assert not (tmp_path / "last.pt").exists()
 
 
+def test_a_labels_directory_that_does_not_exist_is_refused_up_front(tmp_path):
+    # a mistyped --labels trained silently on the dataset's own labels, minutes later
+    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, pretrained=None, out=tmp_path / "run",
+                      progress=False, labels=tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="^--labels .*nowhere: no such directory"):
+        train(cfg)
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("decay", [0.0, 1.0])
 def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at_1(tmp_path, decay):
     # decay 0 averages nothing away: the last weights; decay 1 keeps its first update, a copy of

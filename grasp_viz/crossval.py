@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from grasp_viz.compare import sign_test
-from grasp_viz.cornell import open_cornell
+from grasp_viz.cornell import atomic_write_text, open_cornell
 from grasp_viz.data import cornell_items
 from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
-from grasp_viz.train import TrainConfig, split_ids, train_or_resume
+from grasp_viz.train import TrainConfig, saved_run, split_ids, train_or_resume
 
 
 def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
@@ -37,35 +37,72 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     ``cfg.ema``, a third time with the averaged weights (``summary["ema"]``). A long
     cross-validation may span days: call it again with the same settings and each fold that
     finished is scored without training, a cut one resumes (``train_or_resume``); the summary is
-    rewritten after every fold.
+    rewritten after every fold. It keeps the folds an earlier call scored into ``cfg.out`` and
+    this one does not (``cv --only 3 4`` after a cut ``cv``), so it covers every fold on disk.
 
     The last step is also scored on the fold's own training images of ``cfg.dataset`` (not the
     crops or extra roots): ``summary["last_step"]["fit"]``. A model that misses as many of the
     images it trained on as of its test fold underfits; one that gets them all and misses test
     images overfits.
+
+    Raises:
+        ValueError: a fold's folder in ``cfg.out`` holds a run with other settings.
     """
     data = open_cornell(cfg.dataset)
-    kept, last, ema, fit = [], [], [], []
-    for fold in folds if folds is not None else range(cfg.folds):
+    folds = list(folds) if folds is not None else list(range(cfg.folds))
+    for fold in folds:  # another run's folder is refused before minutes of training, not at its fold
+        saved_run(replace(cfg, fold=fold, out=cfg.out / f"fold{fold}"))
+    scored = _earlier_folds(cfg, folds)  # {fold: {"kept", "last", "fit"[, "ema"]}}
+    for fold in folds:
         fold_cfg = replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
         checkpoint = train_or_resume(fold_cfg)
         train_ids, _, test_ids = split_ids(fold_cfg, data.ids)
         test_items = cornell_items(data, test_ids)
-        scored = ((kept, checkpoint), (last, fold_cfg.out / "last.pt")) + ((ema, fold_cfg.out / "ema.pt"),) * (cfg.ema > 0)
-        detectors = {path: Detector.load(path) for _, path in scored}  # best.pt may be last.pt: load it once
-        for results, path in scored:
-            results.append({**evaluate_items(detectors[path], test_items).to_json(), "fold": fold})
-        fit.append(evaluate_items(detectors[fold_cfg.out / "last.pt"], cornell_items(data, train_ids)).accuracy)
-        print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * kept[-1]['accuracy']:.1f} % "
-              f"(last step: {100 * last[-1]['accuracy']:.1f} %"
-              + (f", EMA: {100 * ema[-1]['accuracy']:.1f} %" if ema else "")
-              + f"; last step on its {len(train_ids)} training images: {100 * fit[-1]:.1f} %)", flush=True)
-        summary = {"split": cfg.split, **_summarise(kept),
-                   "last_step": {**_summarise(last), "fit": {"per_fold": fit, "mean": float(np.mean(fit)),
-                                                           "std": float(np.std(fit))}}}
-        if ema:
-            summary["ema"] = _summarise(ema)
-        (cfg.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")  # after each fold: readable midway
+        paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
+        detectors = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
+        entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold}
+                 for name, path in paths.items()}
+        entry["fit"] = evaluate_items(detectors[paths["last"]], cornell_items(data, train_ids)).accuracy
+        scored[fold] = entry
+        print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * entry['kept']['accuracy']:.1f} % "
+              f"(last step: {100 * entry['last']['accuracy']:.1f} %"
+              + (f", EMA: {100 * entry['ema']['accuracy']:.1f} %" if "ema" in entry else "")
+              + f"; last step on its {len(train_ids)} training images: {100 * entry['fit']:.1f} %)", flush=True)
+        summary = _summary(cfg.split, scored)
+        # after each fold: readable midway; atomic, as the next call reads the earlier folds from it
+        atomic_write_text(cfg.out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def _earlier_folds(cfg: TrainConfig, folds: list[int]) -> dict[int, dict]:
+    """The folds other than ``folds`` that ``cfg.out/summary.json`` holds, per fold as
+    ``cross_validate`` scores them; checked up front against the settings of their runs' saved
+    checkpoints, so that no fold is trained into a folder of another run."""
+    path = cfg.out / "summary.json"
+    if not path.exists():
+        return {}
+    old = read_summary(path)
+    fits = dict(zip(old["last_step"]["folds"], old["last_step"]["fit"]["per_fold"]))
+    parts = {"kept": old, "last": old["last_step"]} | ({"ema": old["ema"]} if "ema" in old else {})
+    earlier = {}
+    for fold in sorted(fits.keys() - set(folds)):
+        if saved_run(replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")) is None:
+            print(f"{path}: fold {fold}'s run is gone from {cfg.out}: dropped from the summary", flush=True)
+            continue
+        earlier[fold] = {name: next(r for r in part["per_fold"] if r["fold"] == fold) for name, part in parts.items()}
+        earlier[fold]["fit"] = fits[fold]
+    return earlier
+
+
+def _summary(split: str, scored: dict[int, dict]) -> dict:
+    """``summary.json``'s content from the folds' scores, in fold order (``cross_validate``)."""
+    entries = [scored[fold] for fold in sorted(scored)]
+    fit = [e["fit"] for e in entries]
+    summary = {"split": split, **_summarise([e["kept"] for e in entries]),
+               "last_step": {**_summarise([e["last"] for e in entries]),
+                             "fit": {"per_fold": fit, "mean": float(np.mean(fit)), "std": float(np.std(fit))}}}
+    if all("ema" in e for e in entries):
+        summary["ema"] = _summarise([e["ema"] for e in entries])
     return summary
 
 

@@ -371,6 +371,25 @@ def same_setting(there, here) -> bool:
                              and os.path.realpath(there) == os.path.realpath(here))
 
 
+def saved_run(cfg: TrainConfig) -> dict | None:
+    """The last checkpoint an earlier call left in ``cfg.out``, ``None`` where there is none.
+
+    Raises:
+        ValueError: it is a run with other settings (naming the file and them).
+    """
+    last = cfg.out / "last.pt"
+    if not last.exists():
+        return None
+    saved = read_checkpoint(last, resumable=True)
+    # A run saved before an option existed ran with its default (the paper's behaviour).
+    there = {**config_dict(TrainConfig()), **saved["config"]}
+    differ = [f"{key} {there[key]!r} there, {value!r} here" for key, value in config_dict(cfg).items()
+              if key not in RUN_ONLY and not same_setting(there[key], value)]
+    if differ:
+        raise ValueError(f"{last} is a run with other settings ({'; '.join(differ)}): give another --out")
+    return saved
+
+
 def train_or_resume(cfg: TrainConfig) -> Path:
     """``train(cfg)``, or carry on from what an earlier call left in ``cfg.out`` (``cv`` and
     ``tune`` call it per run): a finished run is kept as it is, a cut one (killed, or out of
@@ -380,16 +399,10 @@ def train_or_resume(cfg: TrainConfig) -> Path:
     Raises:
         ValueError: ``cfg.out`` holds a run with other settings (naming the file and them).
     """
-    last = cfg.out / "last.pt"
-    if not last.exists():
+    saved = saved_run(cfg)
+    if saved is None:
         return train(cfg)
-    saved = read_checkpoint(last, resumable=True)
-    # A run saved before an option existed ran with its default (the paper's behaviour).
-    there = {**config_dict(TrainConfig()), **saved["config"]}
-    differ = [f"{key} {there[key]!r} there, {value!r} here" for key, value in config_dict(cfg).items()
-              if key not in RUN_ONLY and not same_setting(there[key], value)]
-    if differ:
-        raise ValueError(f"{last} is a run with other settings ({'; '.join(differ)}): give another --out")
+    last = cfg.out / "last.pt"
     if saved["step"] < cfg.iterations:
         print(f"resuming {last} at step {saved['step']} of {cfg.iterations}", flush=True)
         return train(replace(cfg, resume=last))

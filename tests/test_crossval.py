@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -105,6 +106,29 @@ def test_a_second_call_scores_finished_folds_resumes_cut_ones_and_refuses_other_
     assert cross_validate(cfg, folds=[0])["per_fold"][0] == first["per_fold"][0]
     with pytest.raises(ValueError, match=r"\(cell_positives 0.0 there, 4.0 here\)"):
         cross_validate(replace(cfg, cell_positives=4.0), folds=[0])
+
+
+def test_a_call_on_some_folds_adds_them_to_the_summary_of_the_others(tmp_path):
+    # `cv --only 3 4` into a run that has folds 0-2 rewrote the summary with folds 3-4 alone
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1, pretrained=None,
+                      val_fraction=0, progress=False, eval_every=10, out=tmp_path, ema=0.5)
+    first, second = cross_validate(cfg, folds=[3]), cross_validate(cfg, folds=[1])
+    assert second["folds"] == [1, 3] and second["last_step"]["folds"] == [1, 3] and second["ema"]["folds"] == [1, 3]
+    assert second["per_fold"][1] == first["per_fold"][0]
+    assert second["last_step"]["fit"]["per_fold"][1] == first["last_step"]["fit"]["per_fold"][0]
+    per = [r["table_i_jaccard_at_30deg"]["0.25"] for r in second["per_fold"]]
+    assert second["table_i_jaccard_at_30deg"]["0.25"]["mean"] == pytest.approx(sum(per) / 2)
+    assert json.loads((tmp_path / "summary.json").read_text()) == second
+    assert report(second).startswith("image-wise, folds [1, 3]")
+    # a fold rescored replaces its entry, not doubles it
+    assert cross_validate(cfg, folds=[3])["folds"] == [1, 3]
+    # another setting is refused up front, before a fold is trained, naming the earlier fold's run
+    with pytest.raises(ValueError, match=rf"^{tmp_path}/fold1/last.pt is a run with other settings \(lr "):
+        cross_validate(replace(cfg, lr=1e-3), folds=[4])
+    assert not (tmp_path / "fold4").exists()
+    # a fold whose run was deleted leaves the summary
+    shutil.rmtree(tmp_path / "fold1")
+    assert cross_validate(cfg, folds=[3])["folds"] == [3]
 
 
 def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False):

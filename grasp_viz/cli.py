@@ -130,11 +130,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         cfg = TrainConfig(dataset=args.dataset, split=args.split, fold=args.fold, folds=args.folds,
                           objects=args.objects, seed=args.seed, val_fraction=0)
         ids = split_ids(cfg, ids)[2]
-    store = None
-    if args.labels is not None:  # a mistyped path must not score the dataset's labels silently
-        if not args.labels.is_dir():
-            raise ValueError(f"--labels {args.labels}: no such directory (the labels directory serve writes)")
-        store = LabelStore(args.labels, dataset)
+    store = LabelStore.existing(args.labels, dataset) if args.labels is not None else None
     items = cornell_items(dataset, ids, store)
     if store is not None:
         changed = sum(not np.array_equal(item.grasps, dataset[item.id].pos) for item in items)

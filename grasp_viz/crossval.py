@@ -51,10 +51,10 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     data = open_cornell(cfg.dataset)
     folds = list(folds) if folds is not None else list(range(cfg.folds))
     for fold in folds:  # another run's folder is refused before minutes of training, not at its fold
-        saved_run(replace(cfg, fold=fold, out=cfg.out / f"fold{fold}"))
+        saved_run(_fold_cfg(cfg, fold))
     scored = _earlier_folds(cfg, folds)  # {fold: {"kept", "last", "fit"[, "ema"]}}
     for fold in folds:
-        fold_cfg = replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
+        fold_cfg = _fold_cfg(cfg, fold)
         checkpoint = train_or_resume(fold_cfg)
         train_ids, _, test_ids = split_ids(fold_cfg, data.ids)
         test_items = cornell_items(data, test_ids)
@@ -74,6 +74,11 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     return summary
 
 
+def _fold_cfg(cfg: TrainConfig, fold: int) -> TrainConfig:
+    """One fold's run: its own folder ``cfg.out/fold<F>``."""
+    return replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
+
+
 def _earlier_folds(cfg: TrainConfig, folds: list[int]) -> dict[int, dict]:
     """The folds other than ``folds`` that ``cfg.out/summary.json`` holds, per fold as
     ``cross_validate`` scores them; checked up front against the settings of their runs' saved
@@ -82,11 +87,13 @@ def _earlier_folds(cfg: TrainConfig, folds: list[int]) -> dict[int, dict]:
     if not path.exists():
         return {}
     old = read_summary(path)
+    if not {"folds", "fit"} <= old["last_step"].keys():
+        raise ValueError(f"{path}: written by an earlier grasp-viz (no per-fold fit): run all folds to rewrite it")
     fits = dict(zip(old["last_step"]["folds"], old["last_step"]["fit"]["per_fold"]))
     parts = {"kept": old, "last": old["last_step"]} | ({"ema": old["ema"]} if "ema" in old else {})
     earlier = {}
     for fold in sorted(fits.keys() - set(folds)):
-        if saved_run(replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")) is None:
+        if saved_run(_fold_cfg(cfg, fold)) is None:
             print(f"{path}: fold {fold}'s run is gone from {cfg.out}: dropped from the summary", flush=True)
             continue
         earlier[fold] = {name: next(r for r in part["per_fold"] if r["fold"] == fold) for name, part in parts.items()}

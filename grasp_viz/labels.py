@@ -195,6 +195,15 @@ class LabelStore:
             except OSError:  # read-only: reads still work, edits will say why they fail
                 pass
 
+    @classmethod
+    def existing(cls, directory, dataset: CornellDataset) -> "LabelStore":
+        """The store of a directory that must exist already: for its readers (``train``,
+        ``eval --labels``), where a missing one is a mistyped path, which would otherwise be read
+        as no corrections at all and train or score on the dataset's own labels."""
+        if not Path(directory).is_dir():
+            raise ValueError(f"--labels {directory}: no such directory (the labels directory serve writes)")
+        return cls(directory, dataset)
+
     def _path(self, id: str) -> Path:
         return self.directory / f"{id}.json"
 

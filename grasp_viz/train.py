@@ -188,8 +188,6 @@ def train(cfg: TrainConfig) -> Path:
     for name in ("iterations", "batch_size", "eval_every"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, not {getattr(cfg, name)}")
-    if cfg.labels is not None and not Path(cfg.labels).is_dir():  # else it trains on the dataset's own labels
-        raise ValueError(f"--labels {cfg.labels}: no such directory (the labels directory serve writes)")
     # Checkpoints first: a bad file is an error before minutes of loading images.
     init = read_checkpoint(cfg.init) if cfg.init is not None else None
     resume = read_checkpoint(cfg.resume, resumable=True) if cfg.resume is not None else None
@@ -198,7 +196,7 @@ def train(cfg: TrainConfig) -> Path:
     torch.manual_seed(train_seed)
     data = open_cornell(cfg.dataset)
     train_ids, val_ids, test_ids = split_ids(cfg, data.ids)
-    store = LabelStore(cfg.labels, data) if cfg.labels is not None else None
+    store = LabelStore.existing(cfg.labels, data) if cfg.labels is not None else None
     train_items = cornell_items(data, train_ids, store)
     for root in cfg.extra:
         extra = open_cornell(root)

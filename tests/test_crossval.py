@@ -131,6 +131,15 @@ def test_a_call_on_some_folds_adds_them_to_the_summary_of_the_others(tmp_path):
     assert cross_validate(cfg, folds=[3])["folds"] == [3]
 
 
+def test_a_summary_without_per_fold_fits_is_refused_naming_it(tmp_path):
+    run = write_summary(tmp_path / "run", "image", {0: {"pcd0100": True}})  # no last_step folds or fit
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, pretrained=None, val_fraction=0,
+                      progress=False, out=run)
+    with pytest.raises(ValueError, match=rf"^{run}/summary.json: written by an earlier grasp-viz"):
+        cross_validate(cfg, folds=[1])
+    assert not (run / "fold1").exists()
+
+
 def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False):
     """A summary as cross_validate writes it, reduced to what pairing reads."""
     per_fold = [{"fold": f, "accuracy": sum(c.values()) / len(c),

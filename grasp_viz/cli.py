@@ -59,7 +59,7 @@ def cmd_cv(args: argparse.Namespace) -> None:
     cfg = train_config(args)
     if args.out is None:
         cfg.out = Path(f"runs/cv-{cfg.split}")
-    print(report(cross_validate(cfg, args.only)))
+    print(report(cross_validate(cfg, args.only, args.init_folds)))
 
 
 def cmd_cv_compare(args: argparse.Namespace) -> None:
@@ -289,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cv", help="k-fold cross-validation: train on k-1 folds, score the held-out one")
     train_options(p)
     p.add_argument("--only", type=int, nargs="+", help="run only these folds")
+    p.add_argument("--init-folds", type=Path, metavar="RUN",
+                   help="fine-tune each fold from RUN/fold<F>/last.pt, an earlier cv on the same folds "
+                        "(e.g. on the full images alone after a run with --crops)")
     p.set_defaults(run=cmd_cv)
 
     p = sub.add_parser("cv-compare", help="pair cross-validations on the same folds image by image: B - A, "

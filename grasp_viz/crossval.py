@@ -22,14 +22,18 @@ import numpy as np
 
 from grasp_viz.compare import sign_test
 from grasp_viz.cornell import atomic_write_text, open_cornell
-from grasp_viz.data import cornell_items
-from grasp_viz.detector import Detector
+from grasp_viz.data import cornell_items, image_hash
+from grasp_viz.detector import Detector, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.train import TrainConfig, saved_run, split_ids, train_or_resume
 
 
-def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
+def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds: Path | None = None) -> dict:
     """Train and score each fold (all of them by default); writes ``cfg.out/summary.json``.
+
+    ``init_folds``: an earlier cross-validation on the same folds; each fold fine-tunes its
+    model, ``init_folds/fold<F>/last.pt`` (e.g. a run with the crops, then on the full images
+    alone), where ``cfg.init`` would start every fold from one checkpoint.
 
     Each fold is scored twice: with the checkpoint kept by validation (``best.pt``, the
     summary's top level) and with the last step's weights (``summary["last_step"]``), so the
@@ -46,15 +50,22 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     images overfits.
 
     Raises:
-        ValueError: a fold's folder in ``cfg.out`` holds a run with other settings.
+        ValueError: a fold's folder in ``cfg.out`` holds a run with other settings; a fold's
+            starting checkpoint trained on images of its test fold, or does not say what it
+            trained on (``held_out``).
     """
     data = open_cornell(cfg.dataset)
     folds = list(folds) if folds is not None else list(range(cfg.folds))
-    for fold in folds:  # another run's folder is refused before minutes of training, not at its fold
-        saved_run(_fold_cfg(cfg, fold))
-    scored = _earlier_folds(cfg, folds)  # {fold: {"kept", "last", "fit"[, "ema"]}}
+    if init_folds is not None and cfg.init is not None:
+        raise ValueError("give --init (one checkpoint for every fold) or --init-folds (each fold its own), not both")
+    for fold in folds:  # refused before minutes of training, not at its fold
+        fold_cfg = _fold_cfg(cfg, fold, init_folds)
+        saved_run(fold_cfg)  # another run's folder
+        if fold_cfg.init is not None:
+            held_out(fold_cfg.init, cornell_items(data, split_ids(fold_cfg, data.ids)[2]), fold)
+    scored = _earlier_folds(cfg, folds, init_folds)  # {fold: {"kept", "last", "fit"[, "ema"]}}
     for fold in folds:
-        fold_cfg = _fold_cfg(cfg, fold)
+        fold_cfg = _fold_cfg(cfg, fold, init_folds)
         checkpoint = train_or_resume(fold_cfg)
         train_ids, _, test_ids = split_ids(fold_cfg, data.ids)
         test_items = cornell_items(data, test_ids)
@@ -74,12 +85,29 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None) -> dict:
     return summary
 
 
-def _fold_cfg(cfg: TrainConfig, fold: int) -> TrainConfig:
-    """One fold's run: its own folder ``cfg.out/fold<F>``."""
-    return replace(cfg, fold=fold, out=cfg.out / f"fold{fold}")
+def _fold_cfg(cfg: TrainConfig, fold: int, init_folds: Path | None = None) -> TrainConfig:
+    """One fold's run: its own folder ``cfg.out/fold<F>``, from ``init_folds/fold<F>/last.pt``
+    where given."""
+    init = init_folds / f"fold{fold}" / "last.pt" if init_folds is not None else cfg.init
+    return replace(cfg, fold=fold, out=cfg.out / f"fold{fold}", init=init)
 
 
-def _earlier_folds(cfg: TrainConfig, folds: list[int]) -> dict[int, dict]:
+def held_out(init: Path, test_items: list, fold: int) -> None:
+    """Refuse a starting checkpoint that trained on images of the test fold (by their pixels,
+    the checkpoint's ``trained_on``): its fold's scores would not be held out. ``--init-folds``
+    from a run on other folds (another ``--seed`` or ``--split``) would be such a leak."""
+    checkpoint = read_checkpoint(init)
+    if "trained_on" not in checkpoint:
+        raise ValueError(f"{init} does not list the images it trained on (an earlier grasp-viz wrote it): "
+                         f"fold {fold}'s scores could not be told held out")
+    trained = set(checkpoint["trained_on"])
+    seen = sum(image_hash(item.image) in trained for item in test_items)
+    if seen:
+        raise ValueError(f"{init} trained on {seen} of fold {fold}'s {len(test_items)} test images: its scores "
+                         "would not be held out (an --init-folds run must have the same --split, --folds and --seed)")
+
+
+def _earlier_folds(cfg: TrainConfig, folds: list[int], init_folds: Path | None = None) -> dict[int, dict]:
     """The folds other than ``folds`` that ``cfg.out/summary.json`` holds, per fold as
     ``cross_validate`` scores them; checked up front against the settings of their runs' saved
     checkpoints, so that no fold is trained into a folder of another run."""
@@ -93,7 +121,7 @@ def _earlier_folds(cfg: TrainConfig, folds: list[int]) -> dict[int, dict]:
     parts = {"kept": old, "last": old["last_step"]} | ({"ema": old["ema"]} if "ema" in old else {})
     earlier = {}
     for fold in sorted(fits.keys() - set(folds)):
-        if saved_run(_fold_cfg(cfg, fold)) is None:
+        if saved_run(_fold_cfg(cfg, fold, init_folds)) is None:
             print(f"{path}: fold {fold}'s run is gone from {cfg.out}: dropped from the summary", flush=True)
             continue
         earlier[fold] = {name: next(r for r in part["per_fold"] if r["fold"] == fold) for name, part in parts.items()}

@@ -261,7 +261,8 @@ def train(cfg: TrainConfig) -> Path:
     cfg.out.mkdir(parents=True, exist_ok=True)
     config = config_dict(cfg)
     ids = {"train": train_ids, "val": val_ids, "test": test_ids}
-    trained_on = sorted({image_hash(item.image) for item in train_items})  # by content, whatever the path
+    # by content, whatever the path; a fine-tune has also trained on what its --init trained on
+    trained_on = sorted({image_hash(item.image) for item in train_items} | set((init or {}).get("trained_on", [])))
 
     def diverged(step: int, why: str) -> ValueError:
         return ValueError(f"training diverged at step {step}: {why}; stopped, {cfg.out} keeps only checkpoints "

@@ -9,8 +9,8 @@ import torch
 
 from grasp_viz.cornell import open_cornell
 from grasp_viz.cli import main
-from grasp_viz.crossval import cross_validate, pair_folds, pairs_report, pooled, read_summary, report
-from grasp_viz.data import cornell_items
+from grasp_viz.crossval import cross_validate, held_out, pair_folds, pairs_report, pooled, read_summary, report
+from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.loss import fcgn_loss
@@ -42,16 +42,28 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
         r["per_image"] for r in summary["per_fold"]]
 
 
+def unlisted_shipped_weights(path: Path) -> Path:
+    """The shipped weights with their list of training images emptied: they trained on every
+    demo image, so a cross-validation on the demo set from them is refused as not held out
+    (``test_a_fine_tune_of_each_fold_starts_from_that_folds_model_and_no_other``); tests of
+    the scoring use them so that scores are not all 0, as from random weights."""
+    checkpoint = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
+    checkpoint["trained_on"] = []
+    torch.save(checkpoint, path)
+    return path
+
+
 def test_the_fit_is_each_last_step_on_its_own_training_images(tmp_path):
     # from the shipped weights with lr ~0, so that the scores are not all 0 as from random weights
-    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1, init=DEFAULT_CHECKPOINT,
-                      lr=1e-12, val_fraction=0, progress=False, eval_every=10, out=tmp_path)
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
+                      init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0,
+                      progress=False, eval_every=10, out=tmp_path / "cv")
     summary = cross_validate(cfg, folds=[0, 3])
     last, data, scores = summary["last_step"], open_cornell(DEMO_ROOT), []
     for fold, fit in zip([0, 3], last["fit"]["per_fold"]):
         train_ids, _, test_ids = split_ids(replace(cfg, fold=fold), data.ids)
         assert len(train_ids) == 24 and not set(train_ids) & set(test_ids)
-        detector = Detector.load(tmp_path / f"fold{fold}" / "last.pt")
+        detector = Detector.load(tmp_path / "cv" / f"fold{fold}" / "last.pt")
         assert fit == evaluate_items(detector, cornell_items(data, train_ids)).accuracy
         scores += [fit, evaluate_items(detector, cornell_items(data, test_ids)).accuracy]
     assert 0 < min(scores) and len(set(scores)) > 1  # scores that tell the images apart
@@ -129,6 +141,56 @@ def test_a_call_on_some_folds_adds_them_to_the_summary_of_the_others(tmp_path):
     # a fold whose run was deleted leaves the summary
     shutil.rmtree(tmp_path / "fold1")
     assert cross_validate(cfg, folds=[3])["folds"] == [3]
+
+
+def test_a_start_that_trained_on_a_test_image_is_refused_by_its_pixels(tmp_path):
+    data = open_cornell(DEMO_ROOT)
+    cfg = TrainConfig(split="image", folds=5, fold=3)
+    test = cornell_items(data, split_ids(cfg, data.ids)[2])
+    checkpoint = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
+    for listed, refused in (([], None), ([image_hash(test[4].image)], "trained on 1 of fold 3's 6 test images"),
+                            (None, "does not list the images it trained on")):
+        if listed is None:
+            del checkpoint["trained_on"]
+        else:
+            checkpoint["trained_on"] = listed
+        torch.save(checkpoint, tmp_path / "start.pt")
+        if refused is None:
+            held_out(tmp_path / "start.pt", test, 3)
+        else:
+            with pytest.raises(ValueError, match=f"^{tmp_path}/start.pt {refused}"):
+                held_out(tmp_path / "start.pt", test, 3)
+
+
+def test_a_fine_tune_of_each_fold_starts_from_that_folds_model_and_no_other(tmp_path):
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1, pretrained=None,
+                      val_fraction=0, progress=False, eval_every=10, out=tmp_path / "first")
+    cross_validate(cfg, folds=[0, 2])
+    fine = replace(cfg, lr=1e-12, out=tmp_path / "fine")  # lr ~0: each fold's weights stay its start's
+    summary = cross_validate(fine, folds=[0, 2], init_folds=tmp_path / "first")
+    assert summary["folds"] == [0, 2]
+    for fold in (0, 2):
+        start = torch.load(tmp_path / "first" / f"fold{fold}" / "last.pt", weights_only=True)
+        tuned = torch.load(tmp_path / "fine" / f"fold{fold}" / "last.pt", weights_only=True)
+        assert tuned["config"]["init"] == str(tmp_path / "first" / f"fold{fold}" / "last.pt")
+        assert tuned["ids"]["test"] == start["ids"]["test"] and tuned["trained_on"] == start["trained_on"]
+        weight = "cls_head.weight"
+        assert torch.allclose(tuned["state_dict"][weight], start["state_dict"][weight], atol=1e-6)
+        assert not torch.allclose(tuned["state_dict"][weight], torch.load(
+            tmp_path / "first" / f"fold{2 - fold}" / "last.pt", weights_only=True)["state_dict"][weight])
+    # a second call scores them, as any cv (each fold's settings hold its own --init)
+    assert cross_validate(fine, folds=[0], init_folds=tmp_path / "first")["per_fold"] == summary["per_fold"]
+    # models that trained on the test fold are refused before any training, naming the file
+    with pytest.raises(ValueError, match=rf"^{tmp_path}/first/fold0/last.pt trained on \d+ of fold 0's 6 test "
+                                         "images: its scores would not be held out"):
+        cross_validate(replace(fine, seed=1, out=tmp_path / "other"), folds=[0], init_folds=tmp_path / "first")
+    with pytest.raises(ValueError, match=rf"^{DEFAULT_CHECKPOINT} trained on 6 of fold 1's 6 test images"):
+        cross_validate(replace(fine, init=DEFAULT_CHECKPOINT, out=tmp_path / "shipped"), folds=[1])
+    assert not (tmp_path / "other").exists() and not (tmp_path / "shipped").exists()
+    with pytest.raises(FileNotFoundError, match="first/fold1/last.pt"):  # a fold the earlier run does not have
+        cross_validate(fine, folds=[1], init_folds=tmp_path / "first")
+    with pytest.raises(ValueError, match="not both"):
+        cross_validate(replace(fine, init=DEFAULT_CHECKPOINT), folds=[0], init_folds=tmp_path / "first")
 
 
 def test_a_summary_without_per_fold_fits_is_refused_naming_it(tmp_path):

@@ -183,6 +183,20 @@ def test_a_labels_directory_that_does_not_exist_is_refused_up_front(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_fine_tune_lists_the_images_its_init_trained_on_too(tmp_path):
+    # it listed only its own: eval and cv took its init's training images for unseen ones
+    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, val_fraction=0,
+                      split="image", progress=False)
+    train(replace(cfg, fold=0, out=tmp_path / "a"))  # trains on folds 1-4
+    train(replace(cfg, fold=1, out=tmp_path / "b", init=tmp_path / "a" / "last.pt"))  # on folds 0, 2-4
+    data = open_cornell(DEMO_ROOT)
+    hashes = lambda ids: {image_hash(data.load_image(i)) for i in ids}  # noqa: E731
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=True)["trained_on"]
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["trained_on"]
+    assert set(a) == hashes(split_ids(replace(cfg, fold=0), IDS)[0]) and len(a) == 24
+    assert set(b) == hashes(IDS) and b == sorted(b)  # fold 1's images through a, fold 0's through b
+
+
 @pytest.mark.parametrize("decay", [0.0, 1.0])
 def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at_1(tmp_path, decay):
     # decay 0 averages nothing away: the last weights; decay 1 keeps its first update, a copy of

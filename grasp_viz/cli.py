@@ -93,7 +93,7 @@ def cmd_tune(args: argparse.Namespace) -> None:
 def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None, predictions: Path | None):
     """One model scored for ``eval``: a checkpoint, or another detector's predictions file
     (then no network runs); its warnings go to stderr."""
-    from grasp_viz.data import image_hash
+    from grasp_viz.data import trained_count
     from grasp_viz.detector import Detector
     from grasp_viz.evaluate import evaluate_items, evaluate_predictions
     from grasp_viz.predictions import coverage, load_predictions, matched
@@ -107,9 +107,8 @@ def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None
     if "trained_on" not in detector.meta:
         print("grasp-viz eval: warning: this checkpoint does not record its training images: "
               f"it may have been trained on some of these ({detector.meta['path']})", file=sys.stderr)
-    else:  # recognised by their pixels: another path or copy of a training image is still one
-        trained = set(detector.meta["trained_on"])
-        seen = sum(image_hash(item.image) in trained for item in items)
+    else:
+        seen = trained_count(detector.meta["trained_on"], [item.image for item in items])
         if seen:
             print(f"grasp-viz eval: warning: {seen} of these {len(items)} images were in the checkpoint's "
                   f"training set ({detector.meta['path']})", file=sys.stderr)

@@ -22,7 +22,7 @@ import numpy as np
 
 from grasp_viz.compare import sign_test
 from grasp_viz.cornell import atomic_write_text, open_cornell
-from grasp_viz.data import cornell_items, image_hash
+from grasp_viz.data import cornell_items, trained_count
 from grasp_viz.detector import Detector, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.train import TrainConfig, saved_run, split_ids, train_or_resume
@@ -100,8 +100,7 @@ def held_out(init: Path, test_items: list, fold: int) -> None:
     if "trained_on" not in checkpoint:
         raise ValueError(f"{init} does not list the images it trained on (an earlier grasp-viz wrote it): "
                          f"fold {fold}'s scores could not be told held out")
-    trained = set(checkpoint["trained_on"])
-    seen = sum(image_hash(item.image) in trained for item in test_items)
+    seen = trained_count(checkpoint["trained_on"], [item.image for item in test_items])
     if seen:
         raise ValueError(f"{init} trained on {seen} of fold {fold}'s {len(test_items)} test images: its scores "
                          "would not be held out (an --init-folds run must have the same --split, --folds and --seed)")

@@ -38,6 +38,13 @@ def image_hash(image: np.ndarray) -> str:
     return hashlib.sha1(str(image.shape).encode() + np.ascontiguousarray(image).tobytes()).hexdigest()[:16]
 
 
+def trained_count(trained_on, images) -> int:
+    """How many of ``images`` (``(H, W, 3)`` arrays) a checkpoint's ``trained_on`` lists: by
+    their pixels, so another path or copy of a training image is still one."""
+    trained = set(trained_on)
+    return sum(image_hash(image) in trained for image in images)
+
+
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     """``(..., H, W, 3)`` uint8 -> ``(..., 3, H, W)`` float32 in [0, 1], the network's input.
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_viz.data import Item, image_hash
+from grasp_viz.data import Item, trained_count
 from grasp_viz.detector import Detector
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
@@ -188,5 +188,5 @@ def before_after(old: Detector, new: Detector, store: LabelStore, ids: list[str]
     labels = {"original": [data[i].pos for i in ids], "corrected": [store.corrected(i) for i in ids]}
     correct = {f"{name} / {kind}": evaluate_items(model, [Item(i, images[i], g) for i, g in zip(ids, grasps)]).correct()
                for name, model in (("before", old), ("after", new)) for kind, grasps in labels.items()}
-    trained = set(old.meta.get("trained_on", []))  # by their pixels, as `eval` recognises them
-    return Comparison(list(ids), split, correct, sum(image_hash(images[i]) in trained for i in ids))
+    seen = trained_count(old.meta.get("trained_on", []), images.values())  # as `eval` recognises them
+    return Comparison(list(ids), split, correct, seen)

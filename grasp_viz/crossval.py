@@ -103,7 +103,8 @@ def held_out(init: Path, test_items: list, fold: int) -> None:
     seen = trained_count(checkpoint["trained_on"], [item.image for item in test_items])
     if seen:
         raise ValueError(f"{init} trained on {seen} of fold {fold}'s {len(test_items)} test images: its scores "
-                         "would not be held out (an --init-folds run must have the same --split, --folds and --seed)")
+                         "would not be held out; start from a model that never saw them (for --init-folds, a run "
+                         "with the same --split, --folds and --seed)")
 
 
 def _earlier_folds(cfg: TrainConfig, folds: list[int], init_folds: Path | None = None) -> dict[int, dict]:

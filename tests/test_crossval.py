@@ -184,7 +184,8 @@ def test_a_fine_tune_of_each_fold_starts_from_that_folds_model_and_no_other(tmp_
     with pytest.raises(ValueError, match=rf"^{tmp_path}/first/fold0/last.pt trained on \d+ of fold 0's 6 test "
                                          "images: its scores would not be held out"):
         cross_validate(replace(fine, seed=1, out=tmp_path / "other"), folds=[0], init_folds=tmp_path / "first")
-    with pytest.raises(ValueError, match=rf"^{DEFAULT_CHECKPOINT} trained on 6 of fold 1's 6 test images"):
+    with pytest.raises(ValueError, match=rf"^{DEFAULT_CHECKPOINT} trained on 6 of fold 1's 6 test images: its scores "
+                                         r"would not be held out; start from a model that never saw them \(for"):
         cross_validate(replace(fine, init=DEFAULT_CHECKPOINT, out=tmp_path / "shipped"), folds=[1])
     assert not (tmp_path / "other").exists() and not (tmp_path / "shipped").exists()
     with pytest.raises(FileNotFoundError, match="first/fold1/last.pt"):  # a fold the earlier run does not have

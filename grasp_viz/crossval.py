@@ -71,7 +71,9 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
         test_items = cornell_items(data, test_ids)
         paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
         detectors = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
-        entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold}
+        # where the fold trained (train.machine): reruns repeat bit for bit only on the same
+        machine = detectors[paths["last"]].meta.get("machine")
+        entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold, "machine": machine}
                  for name, path in paths.items()}
         entry["fit"] = evaluate_items(detectors[paths["last"]], cornell_items(data, train_ids)).accuracy
         scored[fold] = entry
@@ -197,8 +199,9 @@ def read_summary(path) -> dict:
 
 @dataclass(frozen=True)
 class FoldPair:
-    """One test fold scored by runs A and B: their top-1 (fractions) and the images B fixes
-    (A wrong, B right) and breaks (A right, B wrong)."""
+    """One test fold scored by runs A and B: their top-1 (fractions), the images B fixes
+    (A wrong, B right) and breaks (A right, B wrong), and whether the two trained on the same
+    machine (``train.machine``; None where a run's summary does not say, an older grasp-viz)."""
 
     fold: int
     images: int
@@ -206,6 +209,7 @@ class FoldPair:
     b: float
     fixed: list[str]
     broken: list[str]
+    same_machine: bool | None = None
 
 
 def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str] = ("A", "B")) -> list[FoldPair]:
@@ -226,12 +230,14 @@ def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str
         try:
             if any("per_image" not in result for result in part["per_fold"]):
                 raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")
+            machines[name] = {int(result["fold"]): result.get("machine") for result in part["per_fold"]}
             return {int(result["fold"]): {str(image["id"]): bool(image["correct"]) for image in result["per_image"]}
                     for result in part["per_fold"]}
         except (KeyError, TypeError, AttributeError) as error:  # a summary edited by hand, or another file
             raise ValueError(f"{name} is not a grasp-viz cv summary: its folds' per-image results are malformed "
                              f"({type(error).__name__}: {error})") from error
 
+    machines = {}
     folds_a, folds_b = per_fold(a, names[0]), per_fold(b, names[1])
     shared = sorted(folds_a.keys() & folds_b.keys())
     if not shared:
@@ -244,8 +250,10 @@ def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str
                              f"({len(x.keys() - y.keys())} and {len(y.keys() - x.keys())} not in the other): "
                              "other --folds, --objects or --seed")
         ids = sorted(x)
+        there, here = machines[names[0]][fold], machines[names[1]][fold]
         pairs.append(FoldPair(fold, len(ids), float(np.mean([x[i] for i in ids])), float(np.mean([y[i] for i in ids])),
-                              [i for i in ids if y[i] and not x[i]], [i for i in ids if x[i] and not y[i]]))
+                              [i for i in ids if y[i] and not x[i]], [i for i in ids if x[i] and not y[i]],
+                              None if there is None or here is None else there == here))
     return pairs
 
 
@@ -275,9 +283,13 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
     for name_a, name_b, pairs in runs:
         lines += [f"A {name_a}", f"B {name_b}"]
         lines += [f"  fold {p.fold}: A {100 * p.a:5.1f} %  B {100 * p.b:5.1f} %  B - A {100 * (p.b - p.a):+6.1f}  "
-                  f"(fixed {len(p.fixed)}, broken {len(p.broken)} of {p.images})" for p in pairs]
+                  f"(fixed {len(p.fixed)}, broken {len(p.broken)} of {p.images})"
+                  + ("  trained on other machines" if p.same_machine is False else "") for p in pairs]
         lines.append(total(f"  {len(pairs)} fold{'s' * (len(pairs) > 1)}", pairs))
+    everything = [p for _, _, pairs in runs for p in pairs]
     if len(runs) > 1:
-        everything = [p for _, _, pairs in runs for p in pairs]
         lines.append(total(f"pooled, {len(runs)} pairs, {len(everything)} folds", everything))
+    if any(p.same_machine is False for p in everything):
+        lines.append("folds trained on other machines (torch, CPU kernels, threads or device): their difference "
+                     "holds the machines' rounding too, which alone changes a run (grasp_viz/train.py, machine)")
     return "\n".join(lines)

@@ -154,6 +154,23 @@ def get_lr(cfg: TrainConfig, step: int) -> float:
     raise ValueError(f"schedule must be 'inverse' or 'cosine', not {cfg.schedule!r}")
 
 
+def machine(device: torch.device) -> dict:
+    """What a run's floating-point results depend on besides its settings: the torch version,
+    the CPU kernels ATen dispatches to (``AVX2``, ``AVX512``, ...), the thread count and the
+    device. The same settings repeat a run bit for bit only where all four are the same: on 8
+    steps of the recipe, 1 thread against 2 differ from the first loss on, and AVX2 kernels
+    against AVX512 from the second, by more at each step: a rerun on another machine is a new
+    trajectory, and its folds may score otherwise (model/README.md, "Reruns")."""
+    return {"torch": str(torch.__version__), "cpu": torch.backends.cpu.get_cpu_capability(),
+            "threads": torch.get_num_threads(), "device": str(device)}
+
+
+def describe_machine(machine: dict) -> str:
+    """``machine``'s dict in words, for messages."""
+    threads = machine["threads"]
+    return f"torch {machine['torch']}, {machine['cpu']} kernels, {threads} thread{'s' * (threads != 1)}, {machine['device']}"
+
+
 def batch_indices(n: int, batch_size: int, seed: int, full: int | None = None, full_share: float | None = None):
     """Endless batches of indices into ``n`` items, shuffled; a new permutation each epoch. With
     ``full_share``, each batch holds ``round(full_share * batch_size)`` of the first ``full``
@@ -225,6 +242,7 @@ def train(cfg: TrainConfig) -> Path:
     rank, world = distributed_start(device)
     if world > 1 and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    here = machine(device)
     lead = rank == 0  # only the first process logs, validates and writes checkpoints
     net = model.to(device, memory_format=torch.channels_last)
     frozen = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)] if cfg.freeze_bn else []
@@ -252,6 +270,10 @@ def train(cfg: TrainConfig) -> Path:
         start, history, best = resume["step"], resume.get("history", []), resume.get("best")
         if start >= cfg.iterations:
             raise ValueError(f"{cfg.resume}: it is at step {start}; --iterations {cfg.iterations} leaves nothing to train")
+        if lead and resume.get("machine", here) != here:
+            print(f"{cfg.resume} trained on {describe_machine(resume['machine'])}, this run is on "
+                  f"{describe_machine(here)}: the steps from here round differently, so the run will not repeat "
+                  "an uninterrupted one bit for bit", flush=True)
     # torch's EMA of parameters and buffers (BN statistics too): its first update copies the weights.
     ema = torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema),
                                               use_buffers=True) if cfg.ema > 0 else None
@@ -275,7 +297,7 @@ def train(cfg: TrainConfig) -> Path:
             raise diverged(step, f"{len(bad)} weight tensors are not finite, e.g. {bad[0]}")
         path = cfg.out / name
         checkpoint = checkpoint_dict(weights, anchors, config=config, ids=ids, step=step, metrics=metrics,
-                                     history=history, best=best, trained_on=trained_on)
+                                     history=history, best=best, trained_on=trained_on, machine=here)
         if resumable:  # the optimiser state doubles the file; best.pt is for inference only
             checkpoint["optimizer"] = optimizer.state_dict()
             if ema is not None:

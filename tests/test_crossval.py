@@ -40,6 +40,10 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
     last = summary["last_step"]
     assert last["folds"] == [0, 3] and [r["per_image"] for r in last["per_fold"]] == [
         r["per_image"] for r in summary["per_fold"]]
+    # where each fold trained, for cv-compare: its last.pt's record
+    assert [r["machine"] for r in last["per_fold"]] == [
+        torch.load(tmp_path / f"fold{f}" / "last.pt", weights_only=True)["machine"] for f in (0, 3)]
+    assert last["per_fold"][0]["machine"]["threads"] == 2 and last["per_fold"][0]["machine"]["device"] == "cpu"
 
 
 def unlisted_shipped_weights(path: Path) -> Path:
@@ -203,10 +207,12 @@ def test_a_summary_without_per_fold_fits_is_refused_naming_it(tmp_path):
     assert not (run / "fold1").exists()
 
 
-def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False):
-    """A summary as cross_validate writes it, reduced to what pairing reads."""
+def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False, machines: dict | None = None):
+    """A summary as cross_validate writes it, reduced to what pairing reads; ``machines``:
+    per fold, where it trained (an older summary has none)."""
     per_fold = [{"fold": f, "accuracy": sum(c.values()) / len(c),
-                 "per_image": [{"id": i, "correct": ok} for i, ok in c.items()]} for f, c in folds.items()]
+                 "per_image": [{"id": i, "correct": ok} for i, ok in c.items()]}
+                | ({"machine": machines[f]} if machines else {}) for f, c in folds.items()]
     summary = {"split": split, "per_fold": per_fold, "last_step": {"per_fold": per_fold}}
     if ema:
         summary["ema"] = {"per_fold": per_fold}
@@ -241,6 +247,24 @@ def test_two_runs_pair_image_by_image_and_pool_over_seeds(tmp_path, capsys):
     assert main(["cv-compare", str(c), str(d), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["pooled"]["p_value"] == pytest.approx(0.25)  # 0 of 3: 2 / 8
     assert pairs_report([("a", "b", pairs)], "kept").startswith("top-1 of kept by validation, paired")
+
+
+def test_folds_trained_on_other_machines_are_marked(tmp_path, capsys):
+    avx512 = {"torch": "2.13.0", "cpu": "AVX512", "threads": 2, "device": "cpu"}
+    avx2 = {**avx512, "cpu": "AVX2"}
+    folds = {0: {"p1": True, "p2": False}, 1: {"p3": True}}
+    a = write_summary(tmp_path / "a", "image", folds, machines={0: avx512, 1: avx512})
+    b = write_summary(tmp_path / "b", "image", folds, machines={0: avx2, 1: avx512})
+    old = write_summary(tmp_path / "old", "image", folds)  # an older grasp-viz's: it does not say
+    assert [p.same_machine for p in pair_folds(read_summary(a), read_summary(b))] == [False, True]
+    assert [p.same_machine for p in pair_folds(read_summary(a), read_summary(old))] == [None, None]
+    assert main(["cv-compare", str(a), str(b)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[3].endswith("(fixed 0, broken 0 of 2)  trained on other machines")
+    assert lines[4].endswith("(fixed 0, broken 0 of 1)")
+    assert lines[-1].startswith("folds trained on other machines (torch, CPU kernels, threads or device)")
+    assert main(["cv-compare", str(a), str(old)]) == 0
+    assert "machines" not in capsys.readouterr().out
 
 
 def test_pairing_refuses_runs_that_are_not_the_same_folds(tmp_path, capsys):

@@ -68,6 +68,25 @@ def test_a_few_steps_write_a_checkpoint_that_resumes(tmp_path):
     assert resumed["step"] == 3 and [h["step"] for h in resumed["history"]] == [1, 2, 3]
 
 
+def test_a_run_records_its_machine_and_a_resume_on_another_says_it_will_not_repeat(tmp_path, capsys):
+    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
+                      progress=False, val_fraction=0, threads=1)
+    train(cfg)
+    checkpoint = torch.load(tmp_path / "last.pt", weights_only=True)
+    here = checkpoint["machine"]
+    assert here["torch"] == torch.__version__ and here["threads"] == 1 and here["device"] == "cpu"
+    assert here["cpu"] in {"DEFAULT", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256"}
+    torch.save({**checkpoint, "step": 1}, tmp_path / "same.pt")  # the same machine: nothing to say
+    train(replace(cfg, resume=tmp_path / "same.pt"))
+    assert "round differently" not in capsys.readouterr().out
+    torch.save({**checkpoint, "step": 1, "machine": {**here, "cpu": "AVX-elsewhere", "threads": 8}}, tmp_path / "other.pt")
+    train(replace(cfg, resume=tmp_path / "other.pt"))
+    assert (f"{tmp_path / 'other.pt'} trained on torch {here['torch']}, AVX-elsewhere kernels, 8 threads, cpu, this "
+            f"run is on torch {here['torch']}, {here['cpu']} kernels, 1 thread, cpu: the steps from here round "
+            "differently") in capsys.readouterr().out
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["machine"] == here  # where its last steps ran
+
+
 def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path, monkeypatch):
     cfg = TrainConfig(iterations=4, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path / "whole",
                       progress=False, val_fraction=0.1, ema=0.5)

@@ -71,7 +71,7 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
         test_items = cornell_items(data, test_ids)
         paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
         detectors = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
-        # where the fold trained (train.machine): reruns repeat bit for bit only on the same
+        # where the fold trained (train.machine): a rerun repeats bit for bit only on the same
         machine = detectors[paths["last"]].meta.get("machine")
         entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold, "machine": machine}
                  for name, path in paths.items()}
@@ -290,6 +290,6 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
     if len(runs) > 1:
         lines.append(total(f"pooled, {len(runs)} pairs, {len(everything)} folds", everything))
     if any(p.same_machine is False for p in everything):
-        lines.append("folds trained on other machines (torch, CPU kernels, threads or device): their difference "
+        lines.append("folds trained on other machines (torch, CPU kernels, threads, device or processes): their difference "
                      "holds the machines' rounding too, which alone changes a run (grasp_viz/train.py, machine)")
     return "\n".join(lines)

@@ -154,21 +154,23 @@ def get_lr(cfg: TrainConfig, step: int) -> float:
     raise ValueError(f"schedule must be 'inverse' or 'cosine', not {cfg.schedule!r}")
 
 
-def machine(device: torch.device) -> dict:
+def machine(device: torch.device, world: int = 1) -> dict:
     """What a run's floating-point results depend on besides its settings: the torch version,
-    the CPU kernels ATen dispatches to (``AVX2``, ``AVX512``, ...), the thread count and the
-    device. The same settings repeat a run bit for bit only where all four are the same: on 8
-    steps of the recipe, 1 thread against 2 differ from the first loss on, and AVX2 kernels
-    against AVX512 from the second, by more at each step: a rerun on another machine is a new
-    trajectory, and its folds may score otherwise (model/README.md, "Reruns")."""
+    the CPU kernels ATen dispatches to (``AVX2``, ``AVX512``, ...), the thread count, the
+    device and the number of DDP processes (each its own batch). The same settings repeat a run
+    bit for bit only where all of these are the same: on 8 steps of the recipe, 1 thread
+    against 2 differ from the first loss on, and AVX2 kernels against AVX512 from the second,
+    by more at each step: a rerun on another machine is a new trajectory, and its folds may
+    score otherwise (model/README.md, "Reruns")."""
     return {"torch": str(torch.__version__), "cpu": torch.backends.cpu.get_cpu_capability(),
-            "threads": torch.get_num_threads(), "device": str(device)}
+            "threads": torch.get_num_threads(), "device": str(device), "processes": world}
 
 
 def describe_machine(machine: dict) -> str:
     """``machine``'s dict in words, for messages."""
-    threads = machine["threads"]
-    return f"torch {machine['torch']}, {machine['cpu']} kernels, {threads} thread{'s' * (threads != 1)}, {machine['device']}"
+    threads, processes = machine["threads"], machine.get("processes", 1)
+    return (f"torch {machine['torch']}, {machine['cpu']} kernels, {threads} thread{'s' * (threads != 1)}, "
+            f"{machine['device']}" + (f", {processes} processes" if processes > 1 else ""))
 
 
 def batch_indices(n: int, batch_size: int, seed: int, full: int | None = None, full_share: float | None = None):
@@ -242,7 +244,7 @@ def train(cfg: TrainConfig) -> Path:
     rank, world = distributed_start(device)
     if world > 1 and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    here = machine(device)
+    here = machine(device, world)
     lead = rank == 0  # only the first process logs, validates and writes checkpoints
     net = model.to(device, memory_format=torch.channels_last)
     frozen = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)] if cfg.freeze_bn else []

@@ -262,7 +262,7 @@ def test_folds_trained_on_other_machines_are_marked(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[3].endswith("(fixed 0, broken 0 of 2)  trained on other machines")
     assert lines[4].endswith("(fixed 0, broken 0 of 1)")
-    assert lines[-1].startswith("folds trained on other machines (torch, CPU kernels, threads or device)")
+    assert lines[-1].startswith("folds trained on other machines (torch, CPU kernels, threads, device or processes)")
     assert main(["cv-compare", str(a), str(old)]) == 0
     assert "machines" not in capsys.readouterr().out
 

@@ -166,11 +166,12 @@ def machine(device: torch.device, world: int = 1) -> dict:
             "threads": torch.get_num_threads(), "device": str(device), "processes": world}
 
 
-def describe_machine(machine: dict) -> str:
-    """``machine``'s dict in words, for messages."""
-    threads, processes = machine["threads"], machine.get("processes", 1)
-    return (f"torch {machine['torch']}, {machine['cpu']} kernels, {threads} thread{'s' * (threads != 1)}, "
-            f"{machine['device']}" + (f", {processes} processes" if processes > 1 else ""))
+def describe_machine(machine) -> str:
+    """``machine``'s dict in words, for messages; ``?`` for what a record edited by hand lacks."""
+    m = machine if isinstance(machine, dict) else {}
+    threads, processes = m.get("threads", "?"), m.get("processes", 1)
+    return (f"torch {m.get('torch', '?')}, {m.get('cpu', '?')} kernels, {threads} thread{'s' * (threads != 1)}, "
+            f"{m.get('device', '?')}" + (f", {processes} processes" if processes != 1 else ""))
 
 
 def batch_indices(n: int, batch_size: int, seed: int, full: int | None = None, full_share: float | None = None):

@@ -86,6 +86,9 @@ def test_a_run_records_its_machine_and_a_resume_on_another_says_it_will_not_repe
             f"run is on torch {here['torch']}, {here['cpu']} kernels, 1 thread, cpu: the steps from here round "
             "differently") in capsys.readouterr().out
     assert torch.load(tmp_path / "last.pt", weights_only=True)["machine"] == here  # where its last steps ran
+    torch.save({**checkpoint, "step": 1, "machine": "edited by hand"}, tmp_path / "edited.pt")  # no traceback
+    train(replace(cfg, resume=tmp_path / "edited.pt"))
+    assert f"{tmp_path / 'edited.pt'} trained on torch ?, ? kernels, ? threads, ?, this run" in capsys.readouterr().out
 
 
 def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path, monkeypatch):

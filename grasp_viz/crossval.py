@@ -71,7 +71,7 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
         test_items = cornell_items(data, test_ids)
         paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
         detectors = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
-        # where the fold trained (train.machine): a rerun repeats bit for bit only on the same
+        # where the fold trained (train.machine): a rerun repeats bit for bit only on the same machine
         machine = detectors[paths["last"]].meta.get("machine")
         entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold, "machine": machine}
                  for name, path in paths.items()}
@@ -223,34 +223,32 @@ def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str
     if a["split"] != b["split"]:
         raise ValueError(f"{names[0]} is {a['split']}-wise and {names[1]} {b['split']}-wise: not the same folds")
 
-    def per_fold(summary: dict, name: str) -> dict[int, dict[str, bool]]:
+    def per_fold(summary: dict, name: str) -> dict[int, tuple[dict[str, bool], dict | None]]:
+        """Per fold: each image's correctness, and the machine the fold trained on."""
         part = summary if checkpoint == "kept" else summary.get({"last": "last_step", "ema": "ema"}[checkpoint])
         if part is None:
             raise ValueError(f"{name} did not score {CHECKPOINTS[checkpoint]} (a run without --ema)")
         try:
             if any("per_image" not in result for result in part["per_fold"]):
                 raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")
-            machines[name] = {int(result["fold"]): result.get("machine") for result in part["per_fold"]}
-            return {int(result["fold"]): {str(image["id"]): bool(image["correct"]) for image in result["per_image"]}
-                    for result in part["per_fold"]}
+            return {int(result["fold"]): ({str(image["id"]): bool(image["correct"]) for image in result["per_image"]},
+                                          result.get("machine")) for result in part["per_fold"]}
         except (KeyError, TypeError, AttributeError) as error:  # a summary edited by hand, or another file
             raise ValueError(f"{name} is not a grasp-viz cv summary: its folds' per-image results are malformed "
                              f"({type(error).__name__}: {error})") from error
 
-    machines = {}
     folds_a, folds_b = per_fold(a, names[0]), per_fold(b, names[1])
     shared = sorted(folds_a.keys() & folds_b.keys())
     if not shared:
         raise ValueError(f"{names[0]} scored folds {sorted(folds_a)} and {names[1]} folds {sorted(folds_b)}: none in common")
     pairs = []
     for fold in shared:
-        x, y = folds_a[fold], folds_b[fold]
+        (x, there), (y, here) = folds_a[fold], folds_b[fold]
         if x.keys() != y.keys():
             raise ValueError(f"fold {fold}: {names[0]} and {names[1]} scored other test images "
                              f"({len(x.keys() - y.keys())} and {len(y.keys() - x.keys())} not in the other): "
                              "other --folds, --objects or --seed")
         ids = sorted(x)
-        there, here = machines[names[0]][fold], machines[names[1]][fold]
         pairs.append(FoldPair(fold, len(ids), float(np.mean([x[i] for i in ids])), float(np.mean([y[i] for i in ids])),
                               [i for i in ids if y[i] and not x[i]], [i for i in ids if x[i] and not y[i]],
                               None if there is None or here is None else there == here))
@@ -290,6 +288,7 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
     if len(runs) > 1:
         lines.append(total(f"pooled, {len(runs)} pairs, {len(everything)} folds", everything))
     if any(p.same_machine is False for p in everything):
-        lines.append("folds trained on other machines (torch, CPU kernels, threads, device or processes): their difference "
-                     "holds the machines' rounding too, which alone changes a run (grasp_viz/train.py, machine)")
+        lines.append("folds trained on other machines (torch, CPU kernels, threads, device or processes): their "
+                     "difference holds the machines' rounding too, which alone changes a run (grasp_viz/train.py, "
+                     "machine)")
     return "\n".join(lines)

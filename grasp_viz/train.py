@@ -158,7 +158,7 @@ def machine(device: torch.device, world: int = 1) -> dict:
     """What a run's floating-point results depend on besides its settings: the torch version,
     the CPU kernels ATen dispatches to (``AVX2``, ``AVX512``, ...), the thread count, the
     device and the number of DDP processes (each its own batch). The same settings repeat a run
-    bit for bit only where all of these are the same: on 8 steps of the recipe, 1 thread
+    bit for bit only where all of these are the same: in the recipe's first steps, 1 thread
     against 2 differ from the first loss on, and AVX2 kernels against AVX512 from the second,
     by more at each step: a rerun on another machine is a new trajectory, and its folds may
     score otherwise (model/README.md, "Reruns")."""

@@ -72,13 +72,13 @@ def cmd_cv_compare(args: argparse.Namespace) -> None:
     runs = []
     for name_a, name_b in zip(args.runs[::2], args.runs[1::2]):
         runs.append((name_a, name_b, pair_folds(read_summary(name_a), read_summary(name_b), args.checkpoint,
-                                                (name_a, name_b))))
+                                                (name_a, name_b), args.part)))
     if args.json:
-        print(json.dumps({"checkpoint": args.checkpoint, "pairs": [
+        print(json.dumps({"checkpoint": args.checkpoint, "part": args.part, "pairs": [
             {"a": a, "b": b, "folds": [asdict(p) for p in pairs], "total": pooled(pairs)} for a, b, pairs in runs],
             "pooled": pooled([p for _, _, pairs in runs for p in pairs])}, indent=1))
     else:
-        print(pairs_report(runs, args.checkpoint))
+        print(pairs_report(runs, args.checkpoint, args.part))
 
 
 def cmd_tune(args: argparse.Namespace) -> None:
@@ -299,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "A B [A B ...], e.g. baseline and lever for each training seed; the pairs are also pooled")
     p.add_argument("--checkpoint", choices=("last", "kept", "ema"), default="last",
                    help="which scoring to pair: the last step (default), the one kept by validation, the EMA")
+    p.add_argument("--part", choices=("test", "validation"), default="test",
+                   help="which images: the test folds (default), or the folds' validation parts, where a rule "
+                   "written before the runs may choose between them (the test folds never should)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_cv_compare)
 

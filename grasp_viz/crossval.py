@@ -49,6 +49,11 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
     images it trained on as of its test fold underfits; one that gets them all and misses test
     images overfits.
 
+    The last step (and the EMA) is scored on the fold's validation part too, per image: each
+    of their per-fold results holds it as ``validation``. A rule written before two runs, to
+    choose between them, pairs them there (``pair_folds(..., part="validation")``), so that
+    no test fold chooses. Calling a finished run's command again adds it to an older summary.
+
     Raises:
         ValueError: a fold's folder in ``cfg.out`` holds a run with other settings; a fold's
             starting checkpoint trained on images of its test fold, or does not say what it
@@ -67,7 +72,7 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
     for fold in folds:
         fold_cfg = _fold_cfg(cfg, fold, init_folds)
         checkpoint = train_or_resume(fold_cfg)
-        train_ids, _, test_ids = split_ids(fold_cfg, data.ids)
+        train_ids, val_ids, test_ids = split_ids(fold_cfg, data.ids)
         test_items = cornell_items(data, test_ids)
         paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
         detectors = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
@@ -75,6 +80,11 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
         machine = detectors[paths["last"]].meta.get("machine")
         entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold, "machine": machine}
                  for name, path in paths.items()}
+        if val_ids:  # the last step and the EMA on the validation part, per image: what a rule that
+            # chooses between two runs reads (cv-compare --part validation), as the test folds may not
+            val_items = cornell_items(data, val_ids)
+            for name in entry.keys() - {"kept"}:  # the kept checkpoint was chosen on this part
+                entry[name]["validation"] = evaluate_items(detectors[paths[name]], val_items).to_json()
         entry["fit"] = evaluate_items(detectors[paths["last"]], cornell_items(data, train_ids)).accuracy
         scored[fold] = entry
         print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * entry['kept']['accuracy']:.1f} % "
@@ -167,14 +177,22 @@ def report(summary: dict) -> str:
     fit = summary["last_step"]["fit"]
     lines.append(f"last step on its own training images: top-1 {100 * fit['mean']:.1f} ± {100 * fit['std']:.1f} "
                  f"(per fold {', '.join(f'{100 * f:.1f}' for f in fit['per_fold'])})")
+    parts = [r.get("validation") for r in summary["last_step"]["per_fold"]]
+    if all(parts):  # every fold had a validation part
+        right = [sum(image["correct"] for image in part["per_image"]) for part in parts]
+        sizes = [part["images"] for part in parts]
+        lines.append(f"last step on the validation parts: {sum(right)} of {sum(sizes)} images "
+                     f"(per fold {', '.join(f'{r} of {n}' for r, n in zip(right, sizes))})")
     return "\n".join(lines)
 
 
 # --- two runs paired fold by fold ----------------------------------------------------------
 
 # Which scoring of a summary to pair: the last step, the checkpoint kept by validation (the
-# summary's top level) or the weight average.
+# summary's top level) or the weight average; and on which images: the test folds, or the
+# validation parts (the images a rule that chooses between two runs may read).
 CHECKPOINTS = {"last": "the last step", "kept": "kept by validation", "ema": "the weight average (EMA)"}
+PARTS = {"test": "the test folds", "validation": "the validation parts"}
 
 
 def read_summary(path) -> dict:
@@ -212,27 +230,40 @@ class FoldPair:
     same_machine: bool | None = None
 
 
-def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str] = ("A", "B")) -> list[FoldPair]:
+def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str] = ("A", "B"),
+               part: str = "test") -> list[FoldPair]:
     """The folds both ``read_summary`` dicts scored, paired image by image, in fold order.
 
-    ``checkpoint``: a key of ``CHECKPOINTS``. Raises ValueError (naming ``names``) when the
-    runs are of different splits, share no fold, or a shared fold has other test images.
+    ``checkpoint``: a key of ``CHECKPOINTS``; ``part``: a key of ``PARTS``. Raises ValueError
+    (naming ``names``) when the runs are of different splits, share no fold, or a shared fold
+    has other images; or, on the validation parts, for the checkpoint chosen on them or a run
+    that has no per-image validation results.
     """
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, not {checkpoint!r}")
+    if part not in PARTS:
+        raise ValueError(f"part must be one of {', '.join(PARTS)}, not {part!r}")
+    if part == "validation" and checkpoint == "kept":
+        raise ValueError("the checkpoint kept by validation was chosen on the validation parts: "
+                         "pair the last step or the EMA there")
     if a["split"] != b["split"]:
         raise ValueError(f"{names[0]} is {a['split']}-wise and {names[1]} {b['split']}-wise: not the same folds")
 
     def per_fold(summary: dict, name: str) -> dict[int, tuple[dict[str, bool], dict | None]]:
         """Per fold: each image's correctness, and the machine the fold trained on."""
-        part = summary if checkpoint == "kept" else summary.get({"last": "last_step", "ema": "ema"}[checkpoint])
-        if part is None:
+        scoring = summary if checkpoint == "kept" else summary.get({"last": "last_step", "ema": "ema"}[checkpoint])
+        if scoring is None:
             raise ValueError(f"{name} did not score {CHECKPOINTS[checkpoint]} (a run without --ema)")
         try:
-            if any("per_image" not in result for result in part["per_fold"]):
+            if any("per_image" not in result for result in scoring["per_fold"]):
                 raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")
-            return {int(result["fold"]): ({str(image["id"]): bool(image["correct"]) for image in result["per_image"]},
-                                          result.get("machine")) for result in part["per_fold"]}
+            if part == "validation" and any("validation" not in result for result in scoring["per_fold"]):
+                raise ValueError(f"{name} has no per-image validation results (a run without a validation part, or "
+                                 "written by an older grasp-viz: run its grasp-viz cv command again, which scores "
+                                 "the finished folds without training them)")
+            return {int(result["fold"]): ({str(image["id"]): bool(image["correct"]) for image in
+                                           (result if part == "test" else result["validation"])["per_image"]},
+                                          result.get("machine")) for result in scoring["per_fold"]}
         except (KeyError, TypeError, AttributeError) as error:  # a summary edited by hand, or another file
             raise ValueError(f"{name} is not a grasp-viz cv summary: its folds' per-image results are malformed "
                              f"({type(error).__name__}: {error})") from error
@@ -245,7 +276,7 @@ def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str
     for fold in shared:
         (x, there), (y, here) = folds_a[fold], folds_b[fold]
         if x.keys() != y.keys():
-            raise ValueError(f"fold {fold}: {names[0]} and {names[1]} scored other test images "
+            raise ValueError(f"fold {fold}: {names[0]} and {names[1]} scored other {part} images "
                              f"({len(x.keys() - y.keys())} and {len(y.keys() - x.keys())} not in the other): "
                              "other --folds, --objects or --seed")
         ids = sorted(x)
@@ -267,7 +298,7 @@ def pooled(pairs: list[FoldPair]) -> dict:
             "fixed": fixed, "broken": broken, "p_value": sign_test(fixed, broken)}
 
 
-def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = "last") -> str:
+def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = "last", part: str = "test") -> str:
     """What ``grasp-viz cv-compare`` prints: each pair of runs fold by fold with its total,
     then, for several pairs, all their folds pooled."""
 
@@ -277,7 +308,7 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
                 f"± {100 * t['difference_std']:.1f} points; folds up {t['up']}, down {t['down']}; "
                 f"fixed {t['fixed']}, broken {t['broken']}, sign test p = {t['p_value']:.2f}")
 
-    lines = [f"top-1 of {CHECKPOINTS[checkpoint]}, paired image by image"]
+    lines = [f"top-1 of {CHECKPOINTS[checkpoint]} on {PARTS[part]}, paired image by image"]
     for name_a, name_b, pairs in runs:
         lines += [f"A {name_a}", f"B {name_b}"]
         lines += [f"  fold {p.fold}: A {100 * p.a:5.1f} %  B {100 * p.b:5.1f} %  B - A {100 * (p.b - p.a):+6.1f}  "

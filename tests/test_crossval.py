@@ -76,6 +76,30 @@ def test_the_fit_is_each_last_step_on_its_own_training_images(tmp_path):
             f"{100 * last['fit']['std']:.1f} (per fold") in report(summary)
 
 
+def test_the_last_step_and_the_ema_are_scored_on_the_validation_part_per_image(tmp_path):
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
+                      init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0.2,
+                      progress=False, eval_every=10, out=tmp_path / "cv", ema=0.5)
+    summary = cross_validate(cfg, folds=[2])
+    _, val_ids, test_ids = split_ids(replace(cfg, fold=2), open_cornell(DEMO_ROOT).ids)
+    assert len(val_ids) == 5 and not set(val_ids) & set(test_ids)
+    expected = evaluate_items(Detector.load(tmp_path / "cv" / "fold2" / "last.pt"),
+                              cornell_items(open_cornell(DEMO_ROOT), val_ids)).to_json()
+    last, ema = summary["last_step"]["per_fold"][0], summary["ema"]["per_fold"][0]
+    assert last["validation"] == expected and [i["id"] for i in expected["per_image"]] == val_ids
+    assert [i["id"] for i in ema["validation"]["per_image"]] == val_ids
+    assert "validation" not in summary["per_fold"][0]  # best.pt was chosen on them
+    right = sum(i["correct"] for i in expected["per_image"])
+    assert report(summary).endswith(f"last step on the validation parts: {right} of 5 images (per fold {right} of 5)")
+    # a summary written before they were scored gets them from the same command, without training
+    old = json.loads((tmp_path / "cv" / "summary.json").read_text())
+    del old["last_step"]["per_fold"][0]["validation"]
+    (tmp_path / "cv" / "summary.json").write_text(json.dumps(old))
+    stamp = (tmp_path / "cv" / "fold2" / "last.pt").stat().st_mtime_ns
+    assert cross_validate(cfg, folds=[2])["last_step"]["per_fold"][0]["validation"] == expected
+    assert (tmp_path / "cv" / "fold2" / "last.pt").stat().st_mtime_ns == stamp
+
+
 def test_cross_validation_scores_the_weight_average_too(tmp_path):
     cfg = TrainConfig(split="object", folds=5, iterations=2, batch_size=2, warmup=1, pretrained=None,
                       val_fraction=0, progress=False, eval_every=10, out=tmp_path, ema=1e-12)
@@ -207,12 +231,18 @@ def test_a_summary_without_per_fold_fits_is_refused_naming_it(tmp_path):
     assert not (run / "fold1").exists()
 
 
-def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False, machines: dict | None = None):
+def write_summary(path, split, folds: dict[int, dict[str, bool]], ema=False, machines: dict | None = None,
+                  validation: dict[int, dict[str, bool]] | None = None):
     """A summary as cross_validate writes it, reduced to what pairing reads; ``machines``:
-    per fold, where it trained (an older summary has none)."""
-    per_fold = [{"fold": f, "accuracy": sum(c.values()) / len(c),
-                 "per_image": [{"id": i, "correct": ok} for i, ok in c.items()]}
-                | ({"machine": machines[f]} if machines else {}) for f, c in folds.items()]
+    per fold, where it trained (an older summary has none); ``validation``: per fold, its
+    validation part's images (an older summary has none)."""
+    def images(c):
+        return [{"id": i, "correct": ok} for i, ok in c.items()]
+
+    per_fold = [{"fold": f, "accuracy": sum(c.values()) / len(c), "per_image": images(c)}
+                | ({"machine": machines[f]} if machines else {})
+                | ({"validation": {"images": len(validation[f]), "per_image": images(validation[f])}}
+                   if validation else {}) for f, c in folds.items()]
     summary = {"split": split, "per_fold": per_fold, "last_step": {"per_fold": per_fold}}
     if ema:
         summary["ema"] = {"per_fold": per_fold}
@@ -246,7 +276,7 @@ def test_two_runs_pair_image_by_image_and_pool_over_seeds(tmp_path, capsys):
                                  "folds up 1, down 2; fixed 2, broken 5, sign test p = 0.45")
     assert main(["cv-compare", str(c), str(d), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["pooled"]["p_value"] == pytest.approx(0.25)  # 0 of 3: 2 / 8
-    assert pairs_report([("a", "b", pairs)], "kept").startswith("top-1 of kept by validation, paired")
+    assert pairs_report([("a", "b", pairs)], "kept").startswith("top-1 of kept by validation on the test folds, paired")
 
 
 def test_folds_trained_on_other_machines_are_marked(tmp_path, capsys):
@@ -265,6 +295,34 @@ def test_folds_trained_on_other_machines_are_marked(tmp_path, capsys):
     assert lines[-1].startswith("folds trained on other machines (torch, CPU kernels, threads, device or processes)")
     assert main(["cv-compare", str(a), str(old)]) == 0
     assert "machines" not in capsys.readouterr().out
+
+
+def test_runs_pair_on_their_validation_parts_for_a_rule_that_chooses_between_them(tmp_path, capsys):
+    test = {0: {"t1": True, "t2": False}, 1: {"t3": True}}  # the test folds: the same in both runs
+    a = write_summary(tmp_path / "a", "image", test, validation={0: {"v1": True, "v2": False, "v3": False},
+                                                                  1: {"v4": True, "v5": True}})
+    b = write_summary(tmp_path / "b", "image", test, validation={0: {"v1": True, "v2": True, "v3": True},
+                                                                  1: {"v4": False, "v5": True}})
+    pairs = pair_folds(read_summary(a), read_summary(b), part="validation")
+    # fold 0: B fixes v2 and v3; fold 1: B breaks v4; on the test folds nothing moves
+    assert [(p.fold, p.images, p.a, p.b, p.fixed, p.broken) for p in pairs] == [
+        (0, 3, pytest.approx(1 / 3), 1.0, ["v2", "v3"], []), (1, 2, 1.0, 0.5, [], ["v4"])]
+    assert [(p.fixed, p.broken) for p in pair_folds(read_summary(a), read_summary(b))] == [([], []), ([], [])]
+    assert main(["cv-compare", str(a), str(b), "--part", "validation"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("top-1 of the last step on the validation parts, paired image by image\n")
+    assert "fixed 2, broken 1, sign test p = 1.00" in out  # 3 discordant: 2 (1 + 3) / 8
+    assert main(["cv-compare", str(a), str(b), "--part", "validation", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["part"] == "validation"
+    with pytest.raises(ValueError, match=r"^the checkpoint kept by validation was chosen on the validation parts"):
+        pair_folds(read_summary(a), read_summary(b), "kept", part="validation")
+    old = write_summary(tmp_path / "old", "image", test)
+    assert main(["cv-compare", str(a), str(old), "--part", "validation"]) == 2
+    assert capsys.readouterr().err.startswith(f"grasp-viz cv-compare: error: {old} has no per-image validation "
+                                              "results (a run without a validation part, or written by an older")
+    other = write_summary(tmp_path / "other", "image", test, validation={0: {"v9": True}, 1: {"v4": True, "v5": True}})
+    with pytest.raises(ValueError, match=r"^fold 0: A and B scored other validation images \(3 and 1 not in"):
+        pair_folds(read_summary(a), read_summary(other), part="validation")
 
 
 def test_pairing_refuses_runs_that_are_not_the_same_folds(tmp_path, capsys):

@@ -90,6 +90,7 @@ def test_the_last_step_and_the_ema_are_scored_on_the_validation_part_per_image(t
     assert [i["id"] for i in ema["validation"]["per_image"]] == val_ids
     assert "validation" not in summary["per_fold"][0]  # best.pt was chosen on them
     right = sum(i["correct"] for i in expected["per_image"])
+    assert 0 < right < 5  # scores that tell the images apart (the shipped model misses pcd0009 among them)
     assert report(summary).endswith(f"last step on the validation parts: {right} of 5 images (per fold {right} of 5)")
     # a summary written before they were scored gets them from the same command, without training
     old = json.loads((tmp_path / "cv" / "summary.json").read_text())

@@ -84,8 +84,8 @@ def test_a_run_records_its_machine_and_a_resume_on_another_says_it_will_not_repe
     torch.save({**checkpoint, "step": 1, "machine": elsewhere}, tmp_path / "other.pt")
     train(replace(cfg, resume=tmp_path / "other.pt"))
     assert (f"{tmp_path / 'other.pt'} trained on torch {here['torch']}, AVX-elsewhere kernels, 8 threads, cpu, "
-            f"2 processes, this run is on torch {here['torch']}, {here['cpu']} kernels, 1 thread, cpu: the steps from here round "
-            "differently") in capsys.readouterr().out
+            f"2 processes, this run is on torch {here['torch']}, {here['cpu']} kernels, 1 thread, cpu: "
+            "the steps from here round differently") in capsys.readouterr().out
     assert torch.load(tmp_path / "last.pt", weights_only=True)["machine"] == here  # where its last steps ran
     torch.save({**checkpoint, "step": 1, "machine": "edited by hand"}, tmp_path / "edited.pt")  # no traceback
     train(replace(cfg, resume=tmp_path / "edited.pt"))

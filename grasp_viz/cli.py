@@ -39,7 +39,7 @@ def train_config(args: argparse.Namespace):
     cfg = TrainConfig(**{k: v for k, v in vars(args).items() if k in names and v is not None})
     if args.no_pretrained:
         cfg.pretrained = None
-    if cfg.pretrained is None and cfg.init is None:
+    if cfg.pretrained is None and cfg.init is None and getattr(args, "init_folds", None) is None:  # cv's own --init
         print("grasp-viz: no ImageNet weights (--pretrained or GRASP_VIZ_WEIGHTS): "
               "training from scratch", file=sys.stderr)
     return cfg
@@ -60,6 +60,15 @@ def cmd_cv(args: argparse.Namespace) -> None:
     if args.out is None:
         cfg.out = Path(f"runs/cv-{cfg.split}")
     print(report(cross_validate(cfg, args.only, args.init_folds)))
+
+
+def cmd_cv_rerank(args: argparse.Namespace) -> None:
+    from grasp_viz.cornell import atomic_write_text
+    from grasp_viz.rerank import measure, report
+
+    summary = measure(args.folder, args.dataset)
+    atomic_write_text(args.folder / "rerank.json", json.dumps(summary, indent=1) + "\n")
+    print(json.dumps(summary, indent=1) if args.json else report(summary))
 
 
 def cmd_cv_compare(args: argparse.Namespace) -> None:
@@ -304,6 +313,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "written before the runs may choose between them (the test folds never should)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_cv_compare)
+
+    p = sub.add_parser("cv-rerank", help="a learned re-ranker of each image's 10 best candidates, fitted per fold "
+                       "on its training images, against the plain top-1 (writes RUN/rerank.json)")
+    p.add_argument("folder", type=Path, metavar="RUN", help="a grasp-viz cv output folder (RUN/fold<F>/last.pt)")
+    p.add_argument("--dataset", required=True, help="the Cornell root the run was made on")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=cmd_cv_rerank)
 
     p = sub.add_parser("tune", help="hyper-parameter attempts scored on validation parts, never a test fold")
     train_options(p)

@@ -352,3 +352,13 @@ def test_eval_scores_against_the_labels_corrected_in_the_tool(checkpoint, tmp_pa
     # a mistyped directory is an error, not a silent score on the dataset's own labels
     assert main(["eval", "--checkpoint", str(checkpoint), "--labels", str(tmp_path / "nowhere")]) == 2
     assert "--labels" in capsys.readouterr().err
+
+
+def test_a_fine_tune_of_each_fold_is_not_announced_as_a_training_from_scratch(capsys):
+    from grasp_viz.cli import build_parser, train_config
+
+    train_config(build_parser().parse_args(["cv", "--no-pretrained"]))
+    assert "training from scratch" in capsys.readouterr().err
+    for start in (["--init-folds", "runs/cv"], ["--init", "model.pt"]):  # they load trained weights
+        train_config(build_parser().parse_args(["cv", "--no-pretrained", *start]))
+        assert capsys.readouterr().err == ""

@@ -2,16 +2,18 @@
 
 Why: the paper's score P(graspable) is trained on anchor matching (Sec. III-C: the GT centre in
 the anchor's cell, its angle in the anchor's bin), while the benchmark takes the top-1 under
-another rule (Jaccard > 25 %, angle < 30 deg). The right grasp is among the 3 best candidates
-for about 95 % of held-out images and at the top for under 80 %. A logistic regression over a
-few features of the ``K`` best candidates, fitted on the training images' own candidates with
-the benchmark's rule as the label, picks among them. The models rank their own training images
-about as well as held-out ones (model card), so those candidates show the same kind of errors.
+another rule (Jaccard > 25 %, angle < 30 deg). In the cross-validation the right grasp is
+among the 3 best candidates for 96-98 % of held-out images and at the top for 78-83 %. A
+logistic regression over a few features of the ``K`` best candidates, fitted on the training
+images' own candidates with the benchmark's rule as the label, picks among them. The models
+rank their own training images about as well as held-out ones (model card), so those
+candidates show the same kind of errors.
 
     reranker = fit([features(p, size) for p, size in train], [is_correct(...) for ...])
     order = rerank(prediction, image_size, reranker)  # the K re-ranked first, then the rest
 
-``grasp-viz cv-rerank RUN`` measures it on a cross-validation's folds (``cross_validate``).
+``measure`` (``grasp-viz cv-rerank RUN``) scores it on a cross-validation's folds; ``Detector``
+does not apply it (the model card says why).
 """
 
 from __future__ import annotations

@@ -77,6 +77,13 @@ AGREE_ANGLE = 15.0  # degrees
 VOTERS = 20  # each view votes with its best candidates inside the input
 
 
+def agree(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(M, N)`` bool: grasps ``a (M, 5)`` and ``b (N, 5)`` are the same grasp by the rule above
+    (``AGREE_JACCARD``, ``AGREE_ANGLE``)."""
+    turned = angle_difference(a[:, None, 4], b[None, :, 4]) < AGREE_ANGLE
+    return jaccard(a, b, where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
+
+
 def vote(grasps: np.ndarray, scores: np.ndarray, inside: np.ndarray, voters: int = VOTERS) -> np.ndarray:
     """The test-time-augmentation score of view 0's candidates.
 
@@ -95,9 +102,7 @@ def vote(grasps: np.ndarray, scores: np.ndarray, inside: np.ndarray, voters: int
     for view in range(1, len(grasps)):
         candidates = np.flatnonzero(inside[view])
         best = candidates[np.argsort(-scores[view][candidates], kind="stable")[:voters]]
-        turned = angle_difference(grasps[0][:, None, 4], grasps[view][best][None, :, 4]) < AGREE_ANGLE  # (A, voters)
-        agree = jaccard(grasps[0], grasps[view][best], where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
-        total += np.where(agree, scores[view][best][None, :], 0.0).max(axis=1, initial=0.0)
+        total += np.where(agree(grasps[0], grasps[view][best]), scores[view][best][None, :], 0.0).max(axis=1, initial=0.0)
     return total / len(grasps)
 
 

@@ -27,8 +27,7 @@ import torch
 from grasp_viz.compare import sign_test
 from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items
-from grasp_viz.detector import AGREE_ANGLE, AGREE_JACCARD, Detector, Prediction
-from grasp_viz.geometry import angle_difference, jaccard
+from grasp_viz.detector import Detector, Prediction, agree
 from grasp_viz.metric import is_correct
 
 K = 10  # candidates re-ranked per image: the right grasp is among the 10 best for ~100 %
@@ -49,8 +48,8 @@ def candidates(prediction: Prediction) -> np.ndarray:
 def features(prediction: Prediction, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """The ``K`` best candidates of one image and their features (``FEATURES``).
 
-    cluster: the sum of the scores of the ``POOL`` best candidates that agree with this one (the
-    TTA rule: Jaccard > 0.5 and angle < 15 deg; itself included); the offsets are eq. (2)'s raw
+    cluster: the sum of the scores of the ``POOL`` best candidates that agree with this one
+    (``detector.agree``, the TTA rule: Jaccard > 0.5 and angle < 15 deg; itself included); the offsets are eq. (2)'s raw
     ``t``; centre_distance: from the image centre (the centre crop's), in units of 160 px; gap:
     the best score minus this one's.
 
@@ -58,11 +57,9 @@ def features(prediction: Prediction, image_size: tuple[int, int]) -> tuple[np.nd
         ``(K',)`` candidate indices, best first, and ``(K', F)`` float64 (K' <= K).
     """
     pool = candidates(prediction)
-    g, s = prediction.grasps[pool], prediction.scores[pool]
     top = pool[:K]
-    cluster = np.array([s[(angle_difference(g[:, 4], g[i, 4]) < AGREE_ANGLE)
-                          & (jaccard(g, g[i][None])[:, 0] > AGREE_JACCARD)].sum() for i in range(len(top))])
     grasps, scores, deltas = prediction.grasps[top], prediction.scores[top], prediction.deltas[top]
+    cluster = agree(grasps, prediction.grasps[pool]) @ prediction.scores[pool]  # (K',)
     h, w = image_size
     centre = grasps[:, :2] - np.array([(w - 1) / 2, (h - 1) / 2])
     p = np.clip(scores, 1e-6, 1 - 1e-6)
@@ -129,15 +126,15 @@ def measure(run, dataset) -> dict:
     Returns:
         ``{"folds": [{"fold", "weights", "test": part, "validation": part}], "test": total,
         "validation": total}``; a part lists ``images``, ``plain`` and ``reranked`` (correct
-        counts), ``fixed`` and ``broken`` (ids); a total adds the sign test ``p``.
+        counts), ``fixed`` and ``broken`` (ids); a total is ``total``'s.
     """
     run = Path(run)
-    paths = sorted(run.glob("fold*/last.pt"), key=lambda p: int(p.parent.name[4:]))
+    paths = {int(p.parent.name[4:]): p for p in run.glob("fold*/last.pt") if p.parent.name[4:].isdigit()}
     if not paths:
         raise ValueError(f"{run} holds no fold<F>/last.pt: give a grasp-viz cv output folder")
     data = open_cornell(dataset)
     folds = []
-    for path in paths:
+    for fold, path in sorted(paths.items()):
         detector = Detector.load(path)
         ids = detector.meta.get("ids")
         if not ids or not ids.get("train"):
@@ -147,25 +144,31 @@ def measure(run, dataset) -> dict:
         train = [(*features(prediction, item.image.shape[:2]), prediction, item) for item, prediction in predicted["train"]]
         # the label: the candidate passes the benchmark's rule against its image's GTs
         reranker = fit([x for _, x, _, _ in train], [is_correct(p.grasps[top], item.grasps) for top, _, p, item in train])
-        entry = {"fold": int(path.parent.name[4:]), "weights": reranker.to_json()}
+        entry = {"fold": fold, "weights": reranker.to_json()}
         for part, name in (("val", "validation"), ("test", "test")):
             plain, reranked = {}, {}
             for item, prediction in predicted[part]:
-                plain[item.id] = bool(is_correct(prediction.grasps[prediction.order()[0]][None], item.grasps)[0])
+                plain[item.id] = bool(is_correct(prediction.top1()[None], item.grasps)[0])
                 pick = rerank(prediction, item.image.shape[:2], reranker)[0]
                 reranked[item.id] = bool(is_correct(prediction.grasps[pick][None], item.grasps)[0])
             entry[name] = {"images": len(plain), "plain": sum(plain.values()), "reranked": sum(reranked.values()),
                            "fixed": [i for i in plain if reranked[i] and not plain[i]],
                            "broken": [i for i in plain if plain[i] and not reranked[i]]}
         folds.append(entry)
-    summary = {"run": str(run), "folds": folds}
-    for name in ("test", "validation"):
-        parts = [f[name] for f in folds]
-        fixed, broken = sum(len(p["fixed"]) for p in parts), sum(len(p["broken"]) for p in parts)
-        summary[name] = {"images": sum(p["images"] for p in parts), "plain": sum(p["plain"] for p in parts),
-                         "reranked": sum(p["reranked"] for p in parts), "fixed": fixed, "broken": broken,
-                         "p": sign_test(fixed, broken)}
-    return summary
+    return {"run": str(run), "folds": folds, **{name: total([f[name] for f in folds]) for name in ("test", "validation")}}
+
+
+def total(parts: list[dict]) -> dict:
+    """Folds' parts (``measure``'s) together: the counts, the sign test ``p`` of all images fixed
+    against all broken, and, per fold as cv's summary gives it, the mean and std of the plain and
+    the re-ranked top-1 and of their change."""
+    fixed, broken = sum(len(p["fixed"]) for p in parts), sum(len(p["broken"]) for p in parts)
+    plain, reranked = (np.array([p[key] / p["images"] for p in parts]) for key in ("plain", "reranked"))
+    return {"images": sum(p["images"] for p in parts), "plain": sum(p["plain"] for p in parts),
+            "reranked": sum(p["reranked"] for p in parts), "fixed": fixed, "broken": broken,
+            "p": sign_test(fixed, broken),
+            **{key: {"mean": float(v.mean()), "std": float(v.std())}
+               for key, v in (("plain_top1", plain), ("reranked_top1", reranked), ("change", reranked - plain))}}
 
 
 def report(summary: dict) -> str:
@@ -178,6 +181,8 @@ def report(summary: dict) -> str:
         for f in summary["folds"]]
     for name in ("test", "validation"):
         t = summary[name]
-        lines.append(f"{name}: top-1 {100 * t['plain'] / t['images']:.1f} -> {100 * t['reranked'] / t['images']:.1f} % "
-                     f"({counts(t, t['fixed'], t['broken'])}, sign test p = {t['p']:.2f})")
+        lines.append(f"{name}, {len(summary['folds'])} folds: top-1 {100 * t['plain_top1']['mean']:.1f} -> "
+                     f"{100 * t['reranked_top1']['mean']:.1f} ± {100 * t['reranked_top1']['std']:.1f} %, change "
+                     f"{100 * t['change']['mean']:+.1f} ± {100 * t['change']['std']:.1f} points; "
+                     f"{counts(t, t['fixed'], t['broken'])}, sign test p = {t['p']:.2f}")
     return "\n".join(lines)

@@ -9,7 +9,7 @@ from grasp_viz.compare import sign_test
 from grasp_viz.crossval import cross_validate
 from grasp_viz.detector import Prediction
 from grasp_viz.paths import DEMO_ROOT
-from grasp_viz.rerank import FEATURES, Reranker, features, fit, measure, rerank
+from grasp_viz.rerank import FEATURES, Reranker, features, fit, measure, rerank, total
 from grasp_viz.train import TrainConfig
 
 from test_crossval import unlisted_shipped_weights
@@ -84,13 +84,28 @@ def test_measure_pairs_each_fold_with_the_cross_validations_own_scores(tmp_path,
             p = fold[part]
             assert p["reranked"] - p["plain"] == len(p["fixed"]) - len(p["broken"])
         assert not set(fold["test"]["fixed"]) & {i["id"] for i in last["per_image"] if i["correct"]}
-    total = summary["test"]
-    assert total["images"] == 12 and total["p"] == sign_test(total["fixed"], total["broken"])
+    tested = summary["test"]
+    assert tested["images"] == 12 and tested["p"] == sign_test(tested["fixed"], tested["broken"])
+    # the mean over folds, as cv's summary gives it: its own plain mean is cv's last-step accuracy
+    assert tested["plain_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
     capsys.readouterr()  # what cv printed
     assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
     assert json.loads((tmp_path / "cv" / "rerank.json").read_text()) == json.loads(json.dumps(summary))
     printed = capsys.readouterr().out
     assert printed.splitlines()[0].startswith(f"fold 1: test {summary['folds'][0]['test']['plain']} -> ")
-    assert f"sign test p = {total['p']:.2f}" in printed
+    assert (f"test, 2 folds: top-1 {100 * tested['plain_top1']['mean']:.1f} -> "
+            f"{100 * tested['reranked_top1']['mean']:.1f} ± ") in printed
+    assert f"sign test p = {tested['p']:.2f}" in printed
     assert main(["cv-rerank", str(tmp_path), "--dataset", str(DEMO_ROOT)]) == 2
     assert "holds no fold<F>/last.pt" in capsys.readouterr().err
+
+
+def test_folds_add_up_per_image_and_average_per_fold():
+    parts = [{"images": 20, "plain": 15, "reranked": 18, "fixed": ["a", "b", "c"], "broken": []},
+             {"images": 10, "plain": 9, "reranked": 8, "fixed": [], "broken": ["d"]}]
+    t = total(parts)
+    assert (t["images"], t["plain"], t["reranked"], t["fixed"], t["broken"]) == (30, 24, 26, 3, 1)
+    assert t["p"] == 0.625  # 2 * (1 + 4) / 16
+    assert t["plain_top1"] == pytest.approx({"mean": 0.825, "std": 0.075})  # 75 and 90 %
+    assert t["reranked_top1"] == pytest.approx({"mean": 0.85, "std": 0.05})  # 90 and 80 %
+    assert t["change"] == pytest.approx({"mean": 0.025, "std": 0.125})  # +15 and -10 points

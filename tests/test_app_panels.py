@@ -267,3 +267,23 @@ def test_a_render_writes_a_control_only_for_a_new_view_value_the_control_lacks()
     assert control.writes == 0  # the control already holds it
     tab.show("gt", "GT 3")  # the view moved (a click on a label)
     assert control.value == "GT 3" and control.writes == 1
+
+
+def test_a_selection_made_while_a_frame_is_drawn_waits_for_the_next_frame(labelled):
+    app, store = labelled
+    with raw_tabs(app, 1) as (tab,):
+        wait_for(lambda: tab.shown is not None, what="the first frame")
+        header, calls = app._header, []
+
+        def header_then_select(*args):  # mid-frame, after its labels were read, the event thread
+            calls.append(args)          # selects a label stored since (a handle edit's copy), once
+            if len(calls) == 1:
+                tab.view.selected = ("gt_pos", "stored-later")
+            return header(*args)
+
+        app._header = header_then_select
+        try:
+            app.render(tab)  # drew the selection panel from the newer selection: KeyError 'stored-later'
+        finally:
+            del app._header
+        assert calls  # the frame was drawn from the selection it had checked; the next frame judges the new one

@@ -365,19 +365,19 @@ class App:
         tab.revision = session.revision(image_id)
         scored[image_id] = session.result(image_id)
         entry = session.entry(image_id, labels)  # the same read as tab.labels: rows and uids agree
-        sel = view.selected
+        sel = view.selected  # read once: the frame draws this one, whatever an event selects meanwhile
         if sel is not None and sel[0] == "gt_pos" and sel[1] not in tab.labels:
-            view.selected = None
+            sel = view.selected = None
             self.tell(tab.id, "Selection cleared", "the label you had selected was removed in "
                       "another tab or process", error=False)
         if sel is not None and sel[0] != "gt_pos" and sel[1] >= len(s.prediction.grasps if sel[0] == "pred" else entry.neg):
-            view.selected = None
+            sel = view.selected = None
         with client.atomic():
             new = tab.shown is None or tab.shown[0] != image_id
             if new:
                 self._show_image(tab, image)
             frame = Frame(image_id, position, s, entry, image.shape[:2],
-                          input_transform(image.shape[:2], session.full_image), scored, new)
+                          input_transform(image.shape[:2], session.full_image), scored, new, sel)
             h["position"].content = self._header(position, scored) + (f"\n\n**Read-only**: {read_only}" if read_only else "")
             for panel in self.panels:
                 panel.draw(tab, frame)

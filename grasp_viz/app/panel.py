@@ -73,6 +73,8 @@ class Frame:
     matrix: np.ndarray  # (2, 3) image -> network input
     figures: dict[str, Result]  # the top-1 of every image scored so far, this one included: the figures' data
     new_image: bool  # the image changed since the last render of this tab
+    # the selection as checked against this frame's labels; one made since waits for the next frame
+    selected: tuple | None
 
 
 class Panel:

@@ -40,7 +40,7 @@ class SelectionPanel(Panel):
     def draw(self, tab: Tab, frame: Frame) -> None:
         """The selected rectangle over a black halo (visible on white and dark alike), and its
         details: where it comes from, and its place among those under the click."""
-        sel, p, entry = tab.view.selected, frame.scored.prediction, frame.entry
+        sel, p, entry = frame.selected, frame.scored.prediction, frame.entry
         selected, label, shown = np.zeros((0, 5)), None, sel
         if sel is not None:
             if sel[0] == "pred":

@@ -1,6 +1,7 @@
 """The panels' behaviour (issue 13), on raw tabs (no browser) unless a layout is checked."""
 
 import io
+import threading
 import time
 import zipfile
 
@@ -273,17 +274,19 @@ def test_a_selection_made_while_a_frame_is_drawn_waits_for_the_next_frame(labell
     app, store = labelled
     with raw_tabs(app, 1) as (tab,):
         wait_for(lambda: tab.shown is not None, what="the first frame")
-        header, calls = app._header, []
+        header, calls, me = app._header, [], threading.get_ident()
 
         def header_then_select(*args):  # mid-frame, after its labels were read, the event thread
-            calls.append(args)          # selects a label stored since (a handle edit's copy), once
-            if len(calls) == 1:
+            if threading.get_ident() == me and not calls:  # selects a label stored since (a handle
+                calls.append(args)                          # edit's copy), once, in this frame only
                 tab.view.selected = ("gt_pos", "stored-later")
             return header(*args)
 
-        app._header = header_then_select
+        app._header = header_then_select  # the app's own render thread calls it too: it selects nothing
         try:
-            app.render(tab)  # drew the selection panel from the newer selection: KeyError 'stored-later'
+            app.render(tab)  # the selection and edit panels drew the newer selection: KeyError 'stored-later'
         finally:
             del app._header
-        assert calls  # the frame was drawn from the selection it had checked; the next frame judges the new one
+        assert calls and tab.view.selected == ("gt_pos", "stored-later")  # kept for the next frame to judge
+        assert not any(name.startswith("/overlay/handles/") for name in tab.overlays.sent)  # none selected in it
+        assert tab.overlays.sent["/overlay/selected"][0] is False

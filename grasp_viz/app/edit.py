@@ -238,7 +238,7 @@ class EditPanel(Panel):
             jaw = tab.handles["jaw"]
             view.jaw = float(min(max(round(np.median(pos[:, 3])), jaw.min), jaw.max))
             jaw.value = view.jaw
-        sel = view.selected
+        sel = frame.selected  # the one render checked against tab.labels, not one selected since
         self.draw_handles(tab, tab.labels[sel[1]].grasp if sel is not None and sel[0] == "gt_pos" else None)
 
     def draw_handles(self, tab: Tab, grasp: np.ndarray | None) -> None:

@@ -62,7 +62,8 @@ class TeachPanel(Panel):
         if h["teach_gt"].options != names:
             h["teach_gt"].options = names  # viser may move the value: reconcile with the control
             tab.put.pop("teach_gt", None)
-        tab.show("teach_gt", names[min(view.teach_gt, len(names) - 1)])
+        gt = min(max(view.teach_gt, 0), len(names) - 1)  # read once: an event may choose another meanwhile
+        tab.show("teach_gt", names[gt])
         layers = {name: np.zeros((0, 5)) for name in TEACH}
         if view.tab != "Teach":  # the matching and mining below are not free: only on demand
             h["teach_text"].content = ""
@@ -71,10 +72,9 @@ class TeachPanel(Panel):
         elif len(gts) == 0:
             h["teach_text"].content = "This image has no labels to explain."
         else:
-            view.teach_gt = min(view.teach_gt, len(gts) - 1)
             grid, model = s.prediction.grid, session.detector.anchors
             stats, matches, config = matching_stats(gts, grid, view.teach_size, view.teach_k)
-            e = explain_gt(gts[view.teach_gt], grid, config)
+            e = explain_gt(gts[gt], grid, config)
             paper, iou, iou_matches = iou_vs_paper(gts, grid, model)
             own = s.prediction.deltas is not None  # the embedded model's outputs (not another detector's)
             mined = mined_negatives(s.prediction.scores, s.matches) if own else np.zeros(0, int)
@@ -82,7 +82,7 @@ class TeachPanel(Panel):
                      f"**Matching with k = {config.k}, {config.size:.0f} px**: {stats.positives} positive anchors of "
                      f"{stats.anchors} for {len(gts)} GTs — {stats.ratio:.0f} negatives per positive before mining, "
                      f"{stats.hard_negatives} hard negatives (3N) after."]
-            model_anchor = int(s.landed[view.teach_gt])
+            model_anchor = int(s.landed[gt])
             if not own:
                 lines += ["", "**Decoding and hard negatives** need the embedded model's outputs; the predictions "
                           "shown come from a predictions file, so only the anchors and the matching (the embedded "
@@ -104,7 +104,7 @@ class TeachPanel(Panel):
             layers["anchors"] = to_image(e.anchors, matrix)
             if e.anchor != -1:
                 layers["matched"] = to_image(config.anchors(grid)[[e.anchor]].double().numpy(), matrix)
-            layers["gt"] = entry.pos[[view.teach_gt]]
+            layers["gt"] = entry.pos[[gt]]
             layers["mined"] = s.anchors[mined]
             horizontal = AnchorConfig(stride=model.stride, size=model.size, angles=(0.0,)).anchors(grid).double().numpy()
             layers["iou"] = to_image(horizontal[iou_matches != -1], matrix)

@@ -6,7 +6,8 @@ Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both
    1a. that backbone (batch norm folded) vs the trained one; 1b. predict in channels-last vs
    contiguous memory; 1c. with test-time augmentation vs without; 1d. the two sibling heads
    as predict runs them (one matrix product, ``network.conv3x3_matrix``) vs two convolutions;
-2. the paper's matching vs IoU matching (rotated Jaccard >= 0.5 with shapely) on the GTs of
+   1e. with the checkpoint's re-ranker (``rerank.py``) vs without, where it has one;
+2. the paper's matching vs IoU matching (rotated Jaccard >= 0.5, ``geometry.jaccard``) on the GTs of
    the dataset's centre crops;
 3. scoring a whole dataset with the rectangle metric (Tables I and II) vs one image;
 4. training images/s (augmentation, targets, loss, backward, SGD step) vs forward + backward
@@ -27,6 +28,7 @@ import shutil
 import statistics
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +98,12 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
         features = net.backbone(pixels)
         ta, tb = interleaved(lambda: net.heads(features), lambda: (net.reg_head(features), net.cls_head(features)), repeats)
     rows.append(line("1d. heads: product vs two convs", "product", ta, "two convs", tb))
+
+    # 1e. the checkpoint's re-ranker (rerank.py) vs the paper's order: what it adds to predict
+    if detector.reranker is not None:
+        unranked = replace(detector, reranker=None)
+        ta, tb = interleaved(lambda: detector.predict(image), lambda: unranked.predict(image), repeats)
+        rows.append(line("1e. predict: re-ranked vs not", "re-ranked", ta, "by score", tb))
 
     # 2. matching on the GTs of every centre crop
     crops = [torch.from_numpy(center_crop(i.image, i.grasps)[1]).float() for i in items]

@@ -21,7 +21,8 @@ never meets a stale score, nor costs an inference.
 A file holds ``grasps (A, 5)``, ``scores (A,)`` and ``deltas (A, 5)`` float64 (as the
 prediction has them: a hit is bit for bit a fresh run), ``inside (A,)`` bool, ``grid (2,)``
 and ``image_size (2,)`` ``(H, W)``, and ``meta``, a JSON string of the key it was written
-under. The anchors are the model's own (``Detector.anchor_boxes``), not stored. Writes go
+under. The anchors are the model's own (``Detector.anchor_boxes``), not stored, and so is the
+re-ranker's order (``Detector.ranked``: a few milliseconds, recomputed at each load). Writes go
 to a temporary file in the same folder, then ``os.replace``: a reader sees the old file or
 the new one, never half of one. A file that does not load or check -- truncated, foreign,
 written under another key, wrong shapes, non-finite -- is logged as a warning and ignored,
@@ -134,7 +135,7 @@ class PredictionCache:
             raise ValueError("scores outside [0, 1]")
         prediction = Prediction(arrays["grasps"], arrays["scores"], self.detector.anchor_boxes(size, self.full_image),
                                 arrays["deltas"], arrays["inside"], grid)
-        return prediction, size
+        return self.detector.ranked(prediction, size, self.full_image), size
 
     def save(self, image_path, prediction: Prediction, image_size: tuple[int, int]) -> None:
         """Store a prediction of this model for an ``(H, W)`` image, atomically. A failure to

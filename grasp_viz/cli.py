@@ -64,11 +64,11 @@ def cmd_cv(args: argparse.Namespace) -> None:
 
 def cmd_cv_rerank(args: argparse.Namespace) -> None:
     from grasp_viz.cornell import atomic_write_text
-    from grasp_viz.rerank import measure, report
+    from grasp_viz.crossval import measure_reranker, reranker_report
 
-    summary = measure(args.folder, args.dataset)
+    summary = measure_reranker(args.folder, args.dataset)
     atomic_write_text(args.folder / "rerank.json", json.dumps(summary, indent=1) + "\n")
-    print(json.dumps(summary, indent=1) if args.json else report(summary))
+    print(json.dumps(summary, indent=1) if args.json else reranker_report(summary))
 
 
 def cmd_cv_compare(args: argparse.Namespace) -> None:
@@ -112,7 +112,10 @@ def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None
         names = [dataset[item.id].image_path.name for item in items]
         print(f"grasp-viz eval: {coverage(*matched(loaded, names, predictions), len(names))}", file=sys.stderr)
         return evaluate_predictions(items, loaded, names)
-    detector = Detector.load(checkpoint, args.device, args.tta)
+    detector = Detector.load(checkpoint, args.device, args.tta, args.rerank)
+    if detector.reranker is not None and not args.tta and not args.full_image:
+        print(f"grasp-viz eval: {detector.meta['path']}: its re-ranker orders each image's 10 best candidates "
+              "(--no-rerank: the paper's order)", file=sys.stderr)
     if "trained_on" not in detector.meta:
         print("grasp-viz eval: warning: this checkpoint does not record its training images: "
               f"it may have been trained on some of these ({detector.meta['path']})", file=sys.stderr)
@@ -160,7 +163,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
     from grasp_viz.detector import Detector
     from grasp_viz.geometry import grasps_to_corners
 
-    detector = Detector.load(args.checkpoint, args.device, args.tta)
+    detector = Detector.load(args.checkpoint, args.device, args.tta, args.rerank)
     images = []
     for path in [image for path in args.paths for image in list_images(path)]:
         prediction = detector.predict(load_image(path), full_image=args.full_image)
@@ -212,6 +215,11 @@ def device_option(p) -> None:
 def tta_option(p) -> None:
     p.add_argument("--tta", action="store_true", help="test-time augmentation: rank the candidates by the vote "
                    "of the input turned and mirrored (8 views in one batch; not in the paper)")
+
+
+def rerank_option(p) -> None:
+    p.add_argument("--no-rerank", dest="rerank", action="store_false",
+                   help="the paper's order, by score, even where the checkpoint has a re-ranker (grasp_viz/rerank.py)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -287,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
         device_option(p)
         p.add_argument("--out", type=Path, help="output folder (default: runs/latest)")
         p.add_argument("--resume", type=Path, help="continue from a last.pt: its weights, optimiser, step and data stream")
+        p.add_argument("--no-rerank", dest="rerank", action="store_false", default=None,
+                       help="fit no re-ranker at the end (grasp_viz/rerank.py): the checkpoints keep the paper's order")
         p.add_argument("--no-progress", dest="progress", action="store_false",
                        help="no progress bar: stderr then carries only warnings and errors (for logs, child processes)")
 
@@ -340,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     device_option(p)
     tta_option(p)
+    rerank_option(p)
     p.set_defaults(run=cmd_eval)
 
     p = sub.add_parser("predict", help="predict grasps on images or folders, as JSON")
@@ -350,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top", type=int, default=10, help="grasps per image, best first (0: all)")
     device_option(p)
     tta_option(p)
+    rerank_option(p)
     p.set_defaults(run=cmd_predict)
 
     p = sub.add_parser("serve", help="the browser tool (viser): browse images, labels, anchors, predictions")

@@ -10,6 +10,9 @@ Two runs on the same folds (a lever against the baseline, one training seed each
 image by image with ``pair_folds`` (``grasp-viz cv-compare A B``): per fold B - A and the
 images B fixes and breaks, and an exact sign test over the discordant images
 (``compare.sign_test``); several pairs (one per seed) are pooled over all their folds.
+
+``measure_reranker`` (``grasp-viz cv-rerank RUN``) fits the re-ranker (``rerank.py``) on each
+fold's training images and pairs it with the plain top-1 the same way.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from grasp_viz.cornell import atomic_write_text, open_cornell
 from grasp_viz.data import cornell_items, trained_count
 from grasp_viz.detector import Detector, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
+from grasp_viz.metric import is_correct
+from grasp_viz.rerank import fit_on, rerank
 from grasp_viz.train import TrainConfig, saved_run, split_ids, train_or_resume
 
 
@@ -322,4 +327,73 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
         lines.append("folds trained on other machines (torch, CPU kernels, threads, device or processes): their "
                      "difference holds the machines' rounding too, which alone changes a run (grasp_viz/train.py, "
                      "machine)")
+    return "\n".join(lines)
+
+
+def measure_reranker(run, dataset) -> dict:
+    """The re-ranker (``rerank.py``) on a cross-validation ``run`` (``RUN/fold<F>/last.pt``,
+    ``grasp-viz cv-rerank``): per fold, fitted anew on the candidates of the fold's own training
+    images (the checkpoint's ``ids``) and scored on its validation and test images, against the
+    plain top-1 (the checkpoint's own re-ranker, where it has one, is left out).
+
+    Returns:
+        ``{"folds": [{"fold", "weights", "test": part, "validation": part}], "test": total,
+        "validation": total}``; a part lists ``images``, ``plain`` and ``reranked`` (correct
+        counts), ``fixed`` and ``broken`` (ids); a total is ``reranker_total``'s.
+    """
+    run = Path(run)
+    paths = {int(p.parent.name[4:]): p for p in run.glob("fold*/last.pt") if p.parent.name[4:].isdigit()}
+    if not paths:
+        raise ValueError(f"{run} holds no fold<F>/last.pt: give a grasp-viz cv output folder")
+    data = open_cornell(dataset)
+    folds = []
+    for fold, path in sorted(paths.items()):
+        detector = Detector.load(path, rerank=False)
+        ids = detector.meta.get("ids")
+        if not ids or not ids.get("train"):
+            raise ValueError(f"{path} lists no training images (ids): the re-ranker has nothing to fit on")
+        reranker = fit_on(detector, cornell_items(data, ids["train"]))
+        predicted = {part: [(item, detector.predict(item.image)) for item in cornell_items(data, ids[part])]
+                     for part in ("val", "test")}
+        entry = {"fold": fold, "weights": reranker.to_json()}
+        for part, name in (("val", "validation"), ("test", "test")):
+            plain, reranked = {}, {}
+            for item, prediction in predicted[part]:
+                plain[item.id] = bool(is_correct(prediction.top1()[None], item.grasps)[0])
+                pick = rerank(prediction, item.image.shape[:2], reranker)[0]
+                reranked[item.id] = bool(is_correct(prediction.grasps[pick][None], item.grasps)[0])
+            entry[name] = {"images": len(plain), "plain": sum(plain.values()), "reranked": sum(reranked.values()),
+                           "fixed": [i for i in plain if reranked[i] and not plain[i]],
+                           "broken": [i for i in plain if plain[i] and not reranked[i]]}
+        folds.append(entry)
+    return {"run": str(run), "folds": folds, **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
+
+
+def reranker_total(parts: list[dict]) -> dict:
+    """Folds' parts (``measure_reranker``'s) together: the counts, the sign test ``p`` of all images fixed
+    against all broken, and, per fold as cv's summary gives it, the mean and std of the plain and
+    the re-ranked top-1 and of their change."""
+    fixed, broken = sum(len(p["fixed"]) for p in parts), sum(len(p["broken"]) for p in parts)
+    plain, reranked = (np.array([p[key] / p["images"] for p in parts]) for key in ("plain", "reranked"))
+    return {"images": sum(p["images"] for p in parts), "plain": sum(p["plain"] for p in parts),
+            "reranked": sum(p["reranked"] for p in parts), "fixed": fixed, "broken": broken,
+            "p": sign_test(fixed, broken),
+            **{key: {"mean": float(v.mean()), "std": float(v.std())}
+               for key, v in (("plain_top1", plain), ("reranked_top1", reranked), ("change", reranked - plain))}}
+
+
+def reranker_report(summary: dict) -> str:
+    """The lines ``grasp-viz cv-rerank`` prints (``measure_reranker``'s summary)."""
+    def counts(part: dict, fixed: int, broken: int) -> str:
+        return f"{part['plain']} -> {part['reranked']} of {part['images']} ({fixed} fixed, {broken} broken)"
+
+    lines = [f"fold {f['fold']}: " + "; ".join(
+        f"{name} {counts(f[name], len(f[name]['fixed']), len(f[name]['broken']))}" for name in ("test", "validation"))
+        for f in summary["folds"]]
+    for name in ("test", "validation"):
+        t = summary[name]
+        lines.append(f"{name}, {len(summary['folds'])} folds: top-1 {100 * t['plain_top1']['mean']:.1f} -> "
+                     f"{100 * t['reranked_top1']['mean']:.1f} ± {100 * t['reranked_top1']['std']:.1f} %, change "
+                     f"{100 * t['change']['mean']:+.1f} ± {100 * t['change']['std']:.1f} points; "
+                     f"{counts(t, t['fixed'], t['broken'])}, sign test p = {t['p']:.2f}")
     return "\n".join(lines)

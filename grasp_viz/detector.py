@@ -12,13 +12,17 @@ Test-time augmentation (``tta=True``, not in the paper): the network also sees i
 and mirrored (the 8 symmetries of the square crop, the 4 flips of a full image: each moves
 pixels onto pixels), and each plain candidate's score becomes the views' vote (``vote``). It
 re-ranks the plain candidates and moves none of them.
+
+A checkpoint that ``grasp-viz train`` fitted a re-ranker for (``rerank.py``, not in the paper)
+orders each prediction's 10 best candidates by it (``Prediction.ranked``): the top-1 is then
+the re-ranker's choice among them. ``Detector.load(..., rerank=False)`` keeps the paper's order.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -30,9 +34,11 @@ from grasp_viz.anchors import AnchorConfig
 from grasp_viz.augment import OUT_SIZE, center_transform, invert, warp_grasps, warp_image
 from grasp_viz.coder import decode
 from grasp_viz.cornell import check_regular_file
-from grasp_viz.geometry import angle_difference, grasps_to_corners, jaccard
+from grasp_viz.geometry import grasps_to_corners
+from grasp_viz.metric import agree
 from grasp_viz.network import FCGN, fused
 from grasp_viz.paths import MODEL_DIR
+from grasp_viz.rerank import Reranker, rerank
 
 DEFAULT_CHECKPOINT = MODEL_DIR / "fcgn_mobilenet_v2.pt"
 # torch warns about a pickle protocol it may not support, then read_checkpoint says in one
@@ -69,27 +75,15 @@ def input_transform(image_size: tuple[int, int], full_image: bool = False) -> np
     return np.array([[1.0, 0, 0], [0, 1.0, 0]]) if full_image else center_transform(image_size, OUT_SIZE)
 
 
-# Two candidates of different views agree when they are the same grasp by a rule twice as strict as
-# the benchmark's (Jaccard > 25 %, angle < 30 deg): the vote should tell the grasp found from its
-# near misses 10-25 px away, which the benchmark's rule would count as one.
-AGREE_JACCARD = 0.5
-AGREE_ANGLE = 15.0  # degrees
 VOTERS = 20  # each view votes with its best candidates inside the input
-
-
-def agree(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(M, N)`` bool: grasps ``a (M, 5)`` and ``b (N, 5)`` are the same grasp by the rule above
-    (``AGREE_JACCARD``, ``AGREE_ANGLE``)."""
-    turned = angle_difference(a[:, None, 4], b[None, :, 4]) < AGREE_ANGLE
-    return jaccard(a, b, where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
 
 
 def vote(grasps: np.ndarray, scores: np.ndarray, inside: np.ndarray, voters: int = VOTERS) -> np.ndarray:
     """The test-time-augmentation score of view 0's candidates.
 
     A candidate's vote is the mean over the V views of the best score among that view's
-    ``voters`` best candidates inside the input that agree with it (``AGREE_JACCARD``,
-    ``AGREE_ANGLE``), 0 for a view with none; view 0 votes with the candidate's own score. A
+    ``voters`` best candidates inside the input that agree with it (``metric.agree``: Jaccard
+    > 0.5, angle < 15 deg), 0 for a view with none; view 0 votes with the candidate's own score. A
     grasp that every view finds keeps its score; one that only the plain view likes keeps 1/V.
 
     Args:
@@ -134,14 +128,21 @@ class Prediction:
     deltas: np.ndarray | None  # (A, 5) the raw offsets (tx, ty, tw, th, t_theta)
     inside: np.ndarray  # (A,) bool: all four corners inside the network input
     grid: tuple[int, int]  # (H, W) cells of the feature map the anchors sit on
+    ranked: np.ndarray | None = None  # (K,) the re-ranker's order of the K best candidates (rerank.py)
 
-    def order(self) -> np.ndarray:
+    def score_order(self) -> np.ndarray:
         """Anchor indices by descending score, candidates inside the input first."""
         return np.lexsort((-self.scores, ~self.inside))
 
+    def order(self) -> np.ndarray:
+        """Anchor indices best first: the ``ranked`` ones, then the others in ``score_order``
+        (without a re-ranker, ``score_order``)."""
+        plain = self.score_order()
+        return plain if self.ranked is None else np.concatenate([self.ranked, plain[~np.isin(plain, self.ranked)]])
+
     def top1(self) -> np.ndarray:
-        """``(5,)`` the paper's top-1 grasp (the best candidate inside the input, or the best
-        overall when none is inside)."""
+        """``(5,)`` the top-1 grasp: the paper's, the best candidate inside the input (or the best
+        overall when none is inside), unless a re-ranker chose another of the best ``K``."""
         return self.grasps[self.order()[0]]
 
 
@@ -151,6 +152,9 @@ class Detector:
     anchors: AnchorConfig
     meta: dict  # the checkpoint's config, metrics and version, for display
     tta: bool = False  # test-time augmentation: scores are the views' votes (``vote``)
+    # Orders each centre-crop prediction's best candidates (``Prediction.ranked``) where there
+    # is no test-time augmentation: it was fitted on plain scores of the crop (rerank.py).
+    reranker: Reranker | None = None
     # What predict runs: ``model`` with its batch norms and input normalisation folded
     # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
     # weights change later needs a new Detector.
@@ -160,10 +164,11 @@ class Detector:
         self.net = fused(self.model)
 
     @classmethod
-    def load(cls, path: str | Path | None = None, device: str = "cpu", tta: bool = False) -> "Detector":
+    def load(cls, path: str | Path | None = None, device: str = "cpu", tta: bool = False,
+             rerank: bool = True) -> "Detector":
         """Load a checkpoint written by ``grasp-viz train`` (default: the shipped model) onto
         ``device`` (see ``resolve_device``), whichever device it was trained on; ``tta``: see
-        the module's docstring."""
+        the module's docstring; ``rerank``: apply the checkpoint's re-ranker, where it has one."""
         path = Path(path) if path is not None else DEFAULT_CHECKPOINT
         checkpoint = read_checkpoint(path)
         try:
@@ -174,9 +179,10 @@ class Detector:
         load_weights(model, checkpoint, path)
         # channels_last: oneDNN's depthwise convolutions run faster in it (bench figure 1b)
         model.to(resolve_device(device), memory_format=torch.channels_last).eval()
-        meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer")}
+        meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer", "reranker")}
         meta["path"] = str(path)
-        return cls(model, anchors, meta, tta)
+        reranker = Reranker.from_json(checkpoint["reranker"], path) if rerank and "reranker" in checkpoint else None
+        return cls(model, anchors, meta, tta, reranker)
 
     def grid(self, image_size: tuple[int, int], full_image: bool = False) -> tuple[int, int]:
         """The ``(H, W)`` feature grid for an image of ``image_size``: the network input over the
@@ -217,7 +223,7 @@ class Detector:
             grasps[v] = warp_grasps(grasps[v], invert(views[v]))
         back = invert(matrix)
         anchors = self.anchors.anchors(outputs["grid"]).double().numpy()
-        return Prediction(
+        prediction = Prediction(
             grasps=warp_grasps(grasps[0], back),
             scores=vote(grasps, scores, inside) if self.tta else scores[0],
             anchors=warp_grasps(anchors, back),
@@ -225,6 +231,13 @@ class Detector:
             inside=inside[0],
             grid=outputs["grid"],
         )
+        return self.ranked(prediction, image.shape[:2], full_image)
+
+    def ranked(self, prediction: Prediction, image_size: tuple[int, int], full_image: bool = False) -> Prediction:
+        """``prediction`` with its re-ranker's order (``Prediction.ranked``), where it applies."""
+        if self.reranker is None or self.tta or full_image:
+            return prediction
+        return replace(prediction, ranked=rerank(prediction, image_size, self.reranker))
 
 
 def checkpoint_dict(model: FCGN, anchors: AnchorConfig, **extra) -> dict:
@@ -287,6 +300,8 @@ def read_checkpoint(path, resumable: bool = False) -> dict:
     if bad:
         raise ValueError(f"{path} has non-finite (NaN/inf) weights: {', '.join(bad[:3])}"
                          + (f" and {len(bad) - 3} more" if len(bad) > 3 else ""))
+    if "reranker" in checkpoint:
+        Reranker.from_json(checkpoint["reranker"], path)
     return checkpoint
 
 

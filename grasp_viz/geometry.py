@@ -20,13 +20,13 @@ Worked example: ``(100, 50, 40, 10, 30)``. ``u = (0.866, -0.5)``, ``v = (0.5, 0.
 is positive. The same grasp written with ``theta = -150`` or ``210`` normalises to 30.
 
 Functions take numpy arrays or torch tensors of shape ``(..., 5)`` / ``(..., 4, 2)`` and
-return the same kind; ``jaccard`` is exact polygon geometry with shapely and returns numpy.
+return the same kind; ``jaccard`` is exact polygon geometry (rectangles clipped by rectangles)
+and returns numpy.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import shapely
 import torch
 
 ANGLE_RANGE = (-90.0, 90.0)  # half-open: [-90, 90)
@@ -126,12 +126,66 @@ def jaccard(a, b, where: np.ndarray | None = None) -> np.ndarray:
     i, j = np.nonzero(near if where is None else near & where)
     if len(i) == 0:
         return out
-    poly_a = shapely.polygons(grasps_to_corners(a))
-    poly_b = shapely.polygons(grasps_to_corners(b))
-    inter = shapely.area(shapely.intersection(poly_a[i], poly_b[j]))
+    corners_a, corners_b = grasps_to_corners(a), grasps_to_corners(b)
+    inter = intersection_areas(corners_a[i], corners_b[j])
     union = a[i, 2] * a[i, 3] + b[j, 2] * b[j, 3] - inter
     out[i, j] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
     return np.clip(out, 0.0, 1.0)
+
+
+ON_LINE = 1e-6  # px: an edge this close to a line of the other rectangle runs along it
+
+
+def intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Areas of the intersections of rectangles ``a[n]`` and ``b[n]``, each ``(N, 4, 2)``
+    corners in ``grasps_to_corners``' order (the turn ``u -> v`` is positive: each rectangle's
+    interior lies on the left of its edges).
+
+    By Green's theorem the area is half the integral of ``x dy - y dx`` around the boundary of
+    the intersection, which is made of the parts of ``a``'s edges inside ``b`` and of ``b``'s
+    edges inside ``a``. Each edge is cut to the other rectangle by its four half-planes at once
+    (Cyrus-Beck), for all pairs in a few array operations. An edge that runs along an edge of
+    the other rectangle is counted once, as ``a``'s, where both interiors lie on its left (the
+    same direction): identical rectangles give their area, rectangles touching along an edge 0.
+
+    Returns:
+        ``(N,)`` float64.
+    """
+    origin = a.mean(axis=1, keepdims=True)  # coordinates about a's centre: small, no cancellation
+    a, b = a - origin, b - origin
+    n = len(a)
+    # a's edges cut to b and b's to a, in one pass over 2N pairs
+    both = _boundary_inside(np.concatenate([a, b]), np.concatenate([b, a]), np.arange(2 * n) < n)
+    return np.abs(both[:n] + both[n:]) / 2
+
+
+def _boundary_inside(p: np.ndarray, q: np.ndarray, shared: np.ndarray) -> np.ndarray:
+    """``(N,)`` the sum over ``p``'s 4 edges of ``x dy - y dx`` along their parts inside ``q``
+    (``(N, 4, 2)`` corners each); ``shared (N,)``: whether a part along an edge of ``q`` counts."""
+    shared = shared[:, None, None]
+    start, end = p[:, :, None], np.roll(p, -1, axis=1)[:, :, None]  # (N, 4, 1, 2): p's edges
+    corner, edge = q[:, None], (np.roll(q, -1, axis=1) - q)[:, None]  # (N, 1, 4, 2): q's edges
+
+    def side(x):  # (N, 4, 4): > 0 on the inside of q's edge line
+        return edge[..., 0] * (x[..., 1] - corner[..., 1]) - edge[..., 1] * (x[..., 0] - corner[..., 0])
+
+    length = np.maximum(np.sqrt((edge ** 2).sum(axis=-1)), 1e-12)
+    s0, s1 = side(start) / length, side(end) / length  # signed distances from q's edge lines
+    # An edge on a line of q (within ON_LINE px at both ends) is judged by the rule above, not
+    # cut: the crossing of two almost equal lines is anywhere, and a's and b's cuts would not meet.
+    along = (np.abs(s0) <= ON_LINE) & (np.abs(s1) <= ON_LINE)
+    direction = ((end - start) * edge).sum(axis=-1)  # along q's edge (> 0) or against it
+    s0, s1 = np.where(along, 1.0, s0), np.where(along, 1.0, s1)
+    rate = s1 - s0  # along p's edge, the distance is s0 + t (s1 - s0), t in [0, 1]
+    t = -s0 / np.where(rate == 0, 1.0, rate)  # where the edge crosses the line
+    empty = ((rate == 0) & (s0 < 0)) | (along & ~(shared & (direction > 0)))
+    t0 = np.maximum(np.where(rate > 0, t, 0.0).max(axis=2), 0.0)  # (N, 4): enters the last line
+    t1 = np.minimum(np.where(rate < 0, t, 1.0).min(axis=2), 1.0)  # leaves the first
+    keep = (t1 > t0) & ~empty.any(axis=2)
+    d = (end - start)[:, :, 0]
+    x0, x1 = start[:, :, 0] + t0[..., None] * d, start[:, :, 0] + t1[..., None] * d  # (N, 4, 2)
+    cross = x0[..., 0] * x1[..., 1] - x0[..., 1] * x1[..., 0]
+    return np.where(keep, cross, 0.0).sum(axis=1)
 
 
 def _as_numpy(x) -> np.ndarray:

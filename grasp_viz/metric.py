@@ -44,6 +44,21 @@ def is_correct(preds, gts, jaccard_threshold=JACCARD_THRESHOLD, angle_threshold=
     return overlap(preds, gts).correct(jaccard_threshold, angle_threshold)
 
 
+# Two candidates (of two TTA views, or of one image for the re-ranker's cluster feature) are the
+# same grasp by a rule twice as strict as the benchmark's: it tells the grasp found from its near
+# misses 10-25 px away, which the benchmark's rule would count as one.
+AGREE_JACCARD = 2 * JACCARD_THRESHOLD
+AGREE_ANGLE = ANGLE_THRESHOLD / 2  # degrees
+
+
+def agree(a, b) -> np.ndarray:
+    """``(M, N)`` bool: grasps ``a (M, 5)`` and ``b (N, 5)`` are the same grasp by the rule above
+    (``AGREE_JACCARD``, ``AGREE_ANGLE``)."""
+    a, b = np.asarray(a, float).reshape(-1, 5), np.asarray(b, float).reshape(-1, 5)
+    turned = angle_difference(a[:, None, 4], b[None, :, 4]) < AGREE_ANGLE
+    return jaccard(a, b, where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
+
+
 def top1_overlaps(top1, gts_per_image) -> list[Overlap]:
     """One ``Overlap`` per image for its top-1 grasp ``(5,)``, or ``None`` for no prediction."""
     if len(top1) != len(gts_per_image):

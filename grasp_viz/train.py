@@ -43,6 +43,7 @@ from grasp_viz.loss import NEG_POS_RATIO, box_quality, fcgn_loss, hard_negatives
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN, load_imagenet
 from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.rerank import fit_on
 from grasp_viz.splits import find_object_map, image_folds, object_folds, read_object_map
 
 # torchvision's MobileNetV2 ImageNet file; see README "ImageNet weights" for how to get it.
@@ -106,6 +107,9 @@ class TrainConfig:
     # Decay of an exponential moving average of the weights, validated and saved as ema.pt beside
     # the raw ones (0: none, as in the paper; ~0.998 smooths the last few hundred steps).
     ema: float = 0.0
+    # At the end, fit the re-ranker of each image's 10 best candidates (rerank.py; not the
+    # paper's) on the full training images, into every checkpoint written: Detector applies it.
+    rerank: bool = True
     out: Path = Path("runs/latest")
     resume: Path | None = None
     progress: bool = True
@@ -217,10 +221,7 @@ def train(cfg: TrainConfig) -> Path:
     data = open_cornell(cfg.dataset)
     train_ids, val_ids, test_ids = split_ids(cfg, data.ids)
     store = LabelStore.existing(cfg.labels, data) if cfg.labels is not None else None
-    train_items = cornell_items(data, train_ids, store)
-    for root in cfg.extra:
-        extra = open_cornell(root)
-        train_items += cornell_items(extra, extra.ids)
+    train_items = full_images(cfg, data, train_ids, store)
     full = len(train_items)  # full images first, then the crops
     if cfg.crops is not None:
         train_items += crop_items(open_crops(cfg.crops))
@@ -307,8 +308,7 @@ def train(cfg: TrainConfig) -> Path:
                 checkpoint["ema"] = ema.state_dict()
             # every process's augmentation generator: --resume then draws what the run would have
             checkpoint["augmentation"] = augmentation
-        torch.save(checkpoint, path.with_suffix(".tmp"))
-        os.replace(path.with_suffix(".tmp"), path)  # a crash mid-save leaves the old file
+        write_checkpoint(checkpoint, path)
         return path
 
     data_seed = train_seed if rank == 0 else [train_seed, rank]  # each process its own batches
@@ -379,7 +379,47 @@ def train(cfg: TrainConfig) -> Path:
         distributed_end(net, world, lead)
     if lead and ema is not None:  # last.pt: the loop's last step wrote it
         save("ema.pt", cfg.iterations, {"val_top1": history[-1].get("val_ema")}, resumable=False, weights=ema.module)
+    if lead and cfg.rerank:
+        add_rerankers(cfg, train_items[:full])
     return cfg.out / "best.pt" if best is not None else cfg.out / "last.pt"
+
+
+def full_images(cfg: TrainConfig, data, train_ids: list[str], store: LabelStore | None) -> list:
+    """The full images a run trains on (``data.Item``): its training ids of ``cfg.dataset``
+    (against the corrected labels of ``store``) and every image of the ``cfg.extra`` roots."""
+    items = cornell_items(data, train_ids, store)
+    for root in cfg.extra:
+        extra = open_cornell(root)
+        items += cornell_items(extra, extra.ids)
+    return items
+
+
+def write_checkpoint(checkpoint: dict, path: Path) -> None:
+    """``torch.save`` to a temporary file, then ``os.replace``: a crash mid-save leaves the old file."""
+    torch.save(checkpoint, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
+
+
+def add_rerankers(cfg: TrainConfig, items: list | None = None) -> None:
+    """Fit the re-ranker (``rerank.fit_on``) of each checkpoint in ``cfg.out`` that has none,
+    on ``items`` (default: the run's ``full_images``), and store it in the file. Every save of
+    weights drops the re-ranker (``checkpoint_dict`` has none), so one found was fitted on its
+    file's weights; a run killed while fitting gets the rest at its next call."""
+    paths = [cfg.out / name for name in ("best.pt", "last.pt", "ema.pt") if (cfg.out / name).exists()]
+    missing = [(path, checkpoint) for path in paths if "reranker" not in (checkpoint := read_checkpoint(path))]
+    if not missing:
+        return
+    if items is None:
+        data = open_cornell(cfg.dataset)
+        items = full_images(cfg, data, split_ids(cfg, data.ids)[0],
+                            LabelStore.existing(cfg.labels, data) if cfg.labels is not None else None)
+    if not items:  # crops alone: nothing of the benchmark's kind to fit on
+        return
+    for path, checkpoint in missing:
+        checkpoint["reranker"] = fit_on(Detector.load(path, cfg.device, rerank=False), items).to_json()
+        write_checkpoint(checkpoint, path)
+    print(f"re-ranker fitted on the {len(items)} full training images into "
+          f"{', '.join(path.name for path, _ in missing)}", flush=True)
 
 
 # What a run may change between calls without being another experiment.
@@ -431,6 +471,8 @@ def train_or_resume(cfg: TrainConfig) -> Path:
         print(f"resuming {last} at step {saved['step']} of {cfg.iterations}", flush=True)
         return train(replace(cfg, resume=last))
     print(f"{last} has finished its {cfg.iterations} steps: kept, not retrained", flush=True)
+    if cfg.rerank:  # a run cut while it fitted them
+        add_rerankers(cfg)
     return cfg.out / "best.pt" if saved.get("best") is not None else last
 
 

@@ -5,6 +5,7 @@ import copy
 import logging
 import os
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from grasp_viz.cornell import load_image
 from grasp_viz.detector import Detector
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.rerank import FEATURES, Reranker
 from grasp_viz.session import Session, open_entries
 
 IDS = ("pcd0000", "pcd0003", "pcd0006")
@@ -69,6 +71,20 @@ def test_a_hit_is_the_fresh_prediction_bit_for_bit(detector, root, tmp_path):
     assert_same(hit, fresh)
     assert size == (480, 640)
     assert [p.suffix for p in cache.folder.iterdir()] == [".npz"]  # written atomically: no temporary file left
+
+
+def test_a_hit_is_ordered_by_the_detectors_reranker_as_a_fresh_run_is(detector, root, tmp_path):
+    weights = np.zeros(len(FEATURES))
+    weights[FEATURES.index("rank")] = 1.0  # the 10 best by score, the 10th first
+    reranked = replace(detector, reranker=Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights))
+    image = load_image(root / "pcd0000r.png")
+    fresh = reranked.predict(image)
+    assert fresh.ranked is not None and fresh.order()[0] != detector.predict(image).order()[0]
+    cache = PredictionCache(tmp_path / "cache", reranked, full_image=False)
+    cache.save(root / "pcd0000r.png", fresh, image.shape[:2])
+    hit, _ = cache.load(root / "pcd0000r.png")
+    assert_same(hit, fresh)
+    assert hit.ranked.tolist() == fresh.ranked.tolist()
 
 
 def test_the_key_is_the_weights_the_input_and_the_image_file(detector, root, tmp_path, caplog):

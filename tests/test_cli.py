@@ -11,10 +11,14 @@ import torch
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cli import main
-from grasp_viz.detector import checkpoint_dict
+from grasp_viz.cornell import open_cornell
+from grasp_viz.data import cornell_items
+from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector, checkpoint_dict
+from grasp_viz.evaluate import evaluate_items
 from grasp_viz.geometry import grasps_to_corners
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.rerank import FEATURES, Reranker
 
 
 @pytest.fixture(scope="module")
@@ -99,6 +103,28 @@ def test_eval_prints_the_tables_and_json(checkpoint, capsys):
     assert len(result["failures"]) == round(6 * (1 - result["accuracy"]))
     assert main(["eval", "--checkpoint", str(checkpoint), "--fold", "0"]) == 0
     assert "Table I" in capsys.readouterr().out
+
+
+def test_eval_and_predict_apply_the_checkpoints_reranker_unless_told_not_to(tmp_path, capsys):
+    weights = np.zeros(len(FEATURES))
+    weights[FEATURES.index("rank")] = 1.0  # the 10th best by score first: a bad re-ranker, told apart
+    saved = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
+    saved["reranker"] = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights).to_json()
+    path = tmp_path / "reranked.pt"
+    torch.save(saved, path)
+    image = open_cornell(DEMO_ROOT).load_image("pcd0000")
+    accuracies = []
+    for flags, detector in (([], Detector.load(path)), (["--no-rerank"], Detector.load(path, rerank=False))):
+        assert main(["predict", str(DEMO_ROOT / "pcd0000r.png"), "--checkpoint", str(path), "--top", "1", *flags]) == 0
+        (first,) = json.loads(capsys.readouterr().out)["images"][0]["grasps"]
+        assert [first[k] for k in "xywh"] + [first["theta"]] == pytest.approx(detector.predict(image).top1().tolist())
+        assert main(["eval", "--checkpoint", str(path), "--fold", "0", "--json", *flags]) == 0
+        out = capsys.readouterr()
+        items = cornell_items(open_cornell(DEMO_ROOT), [i["id"] for i in json.loads(out.out)["per_image"]])
+        accuracies.append(json.loads(out.out)["accuracy"])
+        assert accuracies[-1] == evaluate_items(detector, items).accuracy
+        assert ("its re-ranker orders each image's 10 best candidates" in out.err) == (not flags)
+    assert accuracies[0] < accuracies[1]
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
@@ -188,6 +214,11 @@ def write_bad_checkpoint(kind, path, good):
         checkpoint["state_dict"]["reg_head.weight"][0, 0] = float("nan")
         checkpoint.update(step=1, optimizer={"state": {}, "param_groups": []})  # --resume gets to the weights
         torch.save(checkpoint, path)
+    elif kind == "bad re-ranker":  # a re-ranker of other features
+        checkpoint = torch.load(good, weights_only=True)
+        checkpoint["reranker"] = {"features": ["logit"], "mean": [0.0], "std": [1.0], "weights": [1.0]}
+        checkpoint.update(step=1, optimizer={"state": {}, "param_groups": []})
+        torch.save(checkpoint, path)
     return path
 
 
@@ -196,7 +227,8 @@ BAD = {"empty": "is not a grasp-viz checkpoint: the file is empty",
        "random bytes": "is not a grasp-viz checkpoint: cannot load it (UnpicklingError",
        "pickle": "is not a grasp-viz checkpoint: cannot load it (UnpicklingError",
        "plain state dict": "is not a grasp-viz checkpoint: no version, model, anchors, state_dict",
-       "NaN weights": "has non-finite (NaN/inf) weights: reg_head.weight"}
+       "NaN weights": "has non-finite (NaN/inf) weights: reg_head.weight",
+       "bad re-ranker": "has a re-ranker that was fitted on the features ['logit']"}
 
 
 @pytest.mark.parametrize("option", ["predict --checkpoint", "train --init", "train --resume"])

@@ -9,7 +9,9 @@ import torch
 
 from grasp_viz.cornell import open_cornell
 from grasp_viz.cli import main
-from grasp_viz.crossval import cross_validate, held_out, pair_folds, pairs_report, pooled, read_summary, report
+from grasp_viz.compare import sign_test
+from grasp_viz.crossval import (cross_validate, held_out, measure_reranker, pair_folds, pairs_report, pooled, read_summary,
+                                report, reranker_total)
 from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
 from grasp_viz.evaluate import evaluate_items
@@ -354,3 +356,52 @@ def test_pairing_refuses_runs_that_are_not_the_same_folds(tmp_path, capsys):
     (tmp_path / "list.json").write_text("[]")
     with pytest.raises(ValueError, match="list.json: not a grasp-viz cv summary"):
         read_summary(tmp_path / "list.json")
+
+
+def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, capsys):
+    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
+                      init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0.2,
+                      progress=False, eval_every=10, out=tmp_path / "cv")
+    cv = cross_validate(cfg, folds=[1, 4])  # each fold's training fitted its re-ranker into last.pt
+    summary = measure_reranker(tmp_path / "cv", DEMO_ROOT)
+    assert [f["fold"] for f in summary["folds"]] == [1, 4]
+    data = open_cornell(DEMO_ROOT)
+    for fold, last in zip(summary["folds"], cv["last_step"]["per_fold"]):
+        path = tmp_path / "cv" / f"fold{fold['fold']}" / "last.pt"
+        assert fold["weights"] == Detector.load(path).reranker.to_json()  # the fit training made, anew
+        # the re-ranked top-1 is the one cv scored with the checkpoint, image by image ...
+        assert fold["test"]["reranked"] == sum(i["correct"] for i in last["per_image"])
+        assert fold["validation"]["reranked"] == sum(i["correct"] for i in last["validation"]["per_image"])
+        # ... and the plain one that of the checkpoint without its re-ranker
+        plain = Detector.load(path, rerank=False)
+        for part, ids in (("test", [i["id"] for i in last["per_image"]]),
+                          ("validation", [i["id"] for i in last["validation"]["per_image"]])):
+            assert fold[part]["plain"] == round(evaluate_items(plain, cornell_items(data, ids)).accuracy * len(ids))
+            p = fold[part]
+            assert p["reranked"] - p["plain"] == len(p["fixed"]) - len(p["broken"])
+        assert set(fold["test"]["fixed"]) <= {i["id"] for i in last["per_image"] if i["correct"]}
+    tested = summary["test"]
+    assert tested["images"] == 12 and tested["p"] == sign_test(tested["fixed"], tested["broken"])
+    # the mean over folds, as cv's summary gives it: its own plain mean is cv's last-step accuracy
+    assert tested["plain_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
+    capsys.readouterr()  # what cv printed
+    assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
+    assert json.loads((tmp_path / "cv" / "rerank.json").read_text()) == json.loads(json.dumps(summary))
+    printed = capsys.readouterr().out
+    assert printed.splitlines()[0].startswith(f"fold 1: test {summary['folds'][0]['test']['plain']} -> ")
+    assert (f"test, 2 folds: top-1 {100 * tested['plain_top1']['mean']:.1f} -> "
+            f"{100 * tested['reranked_top1']['mean']:.1f} ± ") in printed
+    assert f"sign test p = {tested['p']:.2f}" in printed
+    assert main(["cv-rerank", str(tmp_path), "--dataset", str(DEMO_ROOT)]) == 2
+    assert "holds no fold<F>/last.pt" in capsys.readouterr().err
+
+
+def test_folds_add_up_per_image_and_average_per_fold():
+    parts = [{"images": 20, "plain": 15, "reranked": 18, "fixed": ["a", "b", "c"], "broken": []},
+             {"images": 10, "plain": 9, "reranked": 8, "fixed": [], "broken": ["d"]}]
+    t = reranker_total(parts)
+    assert (t["images"], t["plain"], t["reranked"], t["fixed"], t["broken"]) == (30, 24, 26, 3, 1)
+    assert t["p"] == 0.625  # 2 * (1 + 4) / 16
+    assert t["plain_top1"] == pytest.approx({"mean": 0.825, "std": 0.075})  # 75 and 90 %
+    assert t["reranked_top1"] == pytest.approx({"mean": 0.85, "std": 0.05})  # 90 and 80 %
+    assert t["change"] == pytest.approx({"mean": 0.025, "std": 0.125})  # +15 and -10 points

@@ -9,6 +9,7 @@ from grasp_viz.cornell import open_cornell
 from grasp_viz.detector import Detector, Prediction, checkpoint_dict, decode_outputs, read_checkpoint, tta_views, vote
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.rerank import FEATURES, Reranker
 
 
 def zero_delta_detector(seed=0):
@@ -83,6 +84,29 @@ def test_checkpoint_round_trip_gives_the_same_predictions(tmp_path):
     a, b = detector.predict(image), loaded.predict(image)
     np.testing.assert_allclose(a.grasps, b.grasps, atol=1e-5)
     np.testing.assert_allclose(a.scores, b.scores, atol=1e-6)
+
+
+def test_a_checkpoints_reranker_orders_the_ten_best_of_the_crop_and_nothing_else(tmp_path):
+    detector = zero_delta_detector()
+    torch.nn.init.normal_(detector.model.reg_head.bias, std=0.3)  # each of the k anchors its own width
+    weights = np.zeros(len(FEATURES))
+    weights[FEATURES.index("log_w")] = -1.0  # the narrowest of the 10 best first
+    path = tmp_path / "model.pt"
+    torch.save(checkpoint_dict(detector.model, detector.anchors, reranker=Reranker(
+        np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights).to_json()), path)
+    image = open_cornell(DEMO_ROOT).load_image("pcd0003")
+    plain = Detector.load(path, rerank=False).predict(image)
+    assert plain.ranked is None
+    best = plain.score_order()[:10]
+    assert plain.inside[best].all()  # (the 10 best of this model are inside: the re-ranker's candidates)
+    narrowest = best[np.argsort(plain.grasps[best, 2], kind="stable")]
+    ranked = Detector.load(path).predict(image)
+    assert ranked.ranked.tolist() == narrowest.tolist() and ranked.order()[:10].tolist() == narrowest.tolist()
+    assert ranked.top1().tolist() == plain.grasps[narrowest[0]].tolist() != plain.top1().tolist()
+    assert sorted(ranked.order().tolist()) == list(range(len(plain.scores)))  # every anchor, once
+    # fitted on plain scores of the centre crop: not applied to TTA votes or the full image
+    assert Detector.load(path, tta=True).predict(image).ranked is None
+    assert Detector.load(path).predict(image, full_image=True).ranked is None
 
 
 def test_bad_checkpoint_and_bad_image_give_clear_errors(tmp_path):

@@ -8,6 +8,7 @@ from grasp_viz.geometry import (
     angle_difference,
     corners_to_grasps,
     grasps_to_corners,
+    intersection_areas,
     jaccard,
     normalize_angle,
 )
@@ -228,6 +229,32 @@ def test_jaccard_agrees_with_cv2_on_random_rectangles():
         assert j == pytest.approx(ref, abs=1e-4)
         compared += 1
     assert compared > 250 and (ours > 0).sum() > 100
+
+
+def test_intersection_areas_agree_with_shapely_where_edges_meet_exactly():
+    """Random pairs, and the degenerate families the clipping must not double count or lose:
+    identical rectangles, one inside another along two shared edges, two touching along an
+    edge (area 0), and one shifted along its own edges; by hand, a 40 x 20 inside a 20 x 20."""
+    import shapely
+
+    rng = np.random.default_rng(21)
+    a = random_grasps(500, seed=22)
+    b = random_grasps(500, seed=23)
+    b[:, :2] = a[:, :2] + rng.normal(0, 15, (500, 2))
+    b[:100] = a[:100]  # identical
+    b[100:200] = a[100:200] * [1, 1, 0.5, 1, 1]  # half as wide about the same centre: shared long edges
+    a[200:300, 4] = b[200:300, 4] = 0.0
+    b[200:300, :4] = a[200:300, :4]
+    b[200:300, 0] += a[200:300, 2]  # touching along a jaw edge
+    b[300:400] = a[300:400]
+    b[300:400, 0] += 3.0 * np.cos(np.radians(a[300:400, 4]))  # shifted along the opening
+    b[300:400, 1] -= 3.0 * np.sin(np.radians(a[300:400, 4]))
+    ca, cb = grasps_to_corners(a), grasps_to_corners(b)
+    reference = shapely.area(shapely.intersection(shapely.polygons(ca), shapely.polygons(cb)))
+    np.testing.assert_allclose(intersection_areas(ca, cb), reference, rtol=1e-9, atol=1e-9)
+    assert (reference[200:300] < 1e-9).all() and (reference[400:] > 0).sum() > 50
+    inside = grasps_to_corners(np.array([[100.0, 100, 40, 20, 30], [100.0, 100, 20, 20, 30]]))
+    assert intersection_areas(inside[:1], inside[1:]) == pytest.approx([400.0], abs=1e-9)
 
 
 def test_contains_by_hand():

@@ -16,8 +16,8 @@ CARD = (MODEL_DIR / "README.md").read_text()
 
 
 def card_accuracy(row: str) -> float:
-    """The top-1 % that the model card's results table gives for ``row``."""
-    match = re.search(rf"^\| {re.escape(row)} \|.*\| ([0-9.]+) % \|$", CARD, re.MULTILINE)
+    """The top-1 % that the model card's results table gives for ``row`` (as shipped: re-ranked)."""
+    match = re.search(rf"^\| {re.escape(row)} \|.*?\| ([0-9.]+) % \|", CARD, re.MULTILINE)  # the first % column
     assert match, f"model/README.md has no results row {row!r}"
     return float(match.group(1))
 
@@ -52,9 +52,13 @@ def test_predict_on_a_cornell_folder_needs_no_other_argument(cornell_root, tmp_p
     assert main(["predict", str(cornell_root / "01")]) == 0
     images = json.loads(capsys.readouterr().out)["images"]
     assert len(images) == 100 and images[0]["image"] == "pcd0100r.png"
-    for image in images:
-        scores = [g["score"] for g in image["grasps"]]
-        assert len(scores) == 10 and scores == sorted(scores, reverse=True)  # --top 10, best first
+    shipped, dataset = Detector.load(), open_cornell(cornell_root)
+    for image, id in zip(images, dataset.ids):
+        prediction = shipped.predict(dataset.load_image(id))
+        # --top 10, best first: the 10 best by score, in the order the shipped re-ranker gives them
+        assert [g["x"] for g in image["grasps"]] == prediction.grasps[prediction.ranked, 0].tolist()
+        by_score = prediction.score_order()
+        assert sorted(prediction.ranked) == sorted(by_score[prediction.inside[by_score]][:10])
         x, y = image["grasps"][0]["x"], image["grasps"][0]["y"]
         assert 160 <= x <= 480 and 80 <= y <= 400  # the top-1 lies in the centre crop it was found in
 

@@ -1,18 +1,13 @@
 import json
 import math
+import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from grasp_viz.cli import main
-from grasp_viz.compare import sign_test
-from grasp_viz.crossval import cross_validate
 from grasp_viz.detector import Prediction
-from grasp_viz.paths import DEMO_ROOT
-from grasp_viz.rerank import FEATURES, Reranker, features, fit, measure, rerank, total
-from grasp_viz.train import TrainConfig
-
-from test_crossval import unlisted_shipped_weights
+from grasp_viz.rerank import FEATURES, Reranker, features, fit, rerank
 
 
 def three_and_one_outside() -> Prediction:
@@ -45,10 +40,32 @@ def test_features_of_hand_made_candidates():
 def test_rerank_puts_the_best_logit_first_and_keeps_the_rest_in_order():
     weights = np.zeros(len(FEATURES))
     weights[FEATURES.index("abs_tx")] = 1.0
-    by_tx = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights, 0.0)
-    assert rerank(three_and_one_outside(), (480, 640), by_tx).tolist() == [1, 0, 2, 3]
-    ties = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)), 0.0)
-    assert rerank(three_and_one_outside(), (480, 640), ties).tolist() == [0, 1, 2, 3]  # ties: the plain order
+    by_tx = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights)
+    prediction = three_and_one_outside()
+    assert rerank(prediction, (480, 640), by_tx).tolist() == [1, 0, 2]  # the candidates inside, by |tx|
+    assert replace(prediction, ranked=np.array([1, 0, 2])).order().tolist() == [1, 0, 2, 3]  # then the others
+    ties = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)))
+    assert rerank(prediction, (480, 640), ties).tolist() == [0, 1, 2]  # ties: the plain order
+    assert replace(prediction, ranked=np.array([2])).order().tolist() == [2, 0, 1, 3]
+    assert prediction.order().tolist() == prediction.score_order().tolist() == [0, 1, 2, 3]  # none: by score
+
+
+def test_a_reranker_survives_its_json_and_a_bad_one_is_refused_naming_the_file():
+    rng = np.random.default_rng(1)
+    reranker = Reranker(rng.normal(size=len(FEATURES)), rng.uniform(0.5, 2, len(FEATURES)),
+                        rng.normal(size=len(FEATURES)))
+    back = Reranker.from_json(json.loads(json.dumps(reranker.to_json())), "m.pt")
+    x = rng.normal(size=(10, len(FEATURES)))
+    assert back.logits(x).tolist() == reranker.logits(x).tolist()
+    good = reranker.to_json()
+    for bad, why in (([], "is not a dict"), ({**good, "extra": 1}, "is not a dict"),
+                     ({**good, "features": good["features"][:-1]}, "was fitted on the features"),
+                     ({**good, "weights": good["weights"][:3]}, "does not have 11 numbers"),
+                     ({**good, "mean": ["a"] * len(FEATURES)}, "holds something other than numbers"),
+                     ({**good, "weights": [float("nan")] * len(FEATURES)}, "holds a non-finite"),
+                     ({**good, "std": [0.0] * len(FEATURES)}, "holds a non-finite number or a std that is not positive")):
+        with pytest.raises(ValueError, match=f"^m.pt has a re-ranker that {re.escape(why)}"):
+            Reranker.from_json(bad, "m.pt")
 
 
 def test_fit_learns_which_feature_marks_the_right_candidate_and_is_deterministic():
@@ -64,48 +81,10 @@ def test_fit_learns_which_feature_marks_the_right_candidate_and_is_deterministic
     assert np.argmax(np.abs(reranker.weights)) == FEATURES.index("abs_t_theta") and reranker.weights.max() > 0
     assert all(np.argmax(reranker.logits(x)) == np.flatnonzero(y)[0] for x, y in zip(per_image, labels))
     again = fit(per_image, labels)
-    assert again.weights.tolist() == reranker.weights.tolist() and again.bias == reranker.bias
+    assert again.weights.tolist() == reranker.weights.tolist()
     with pytest.raises(ValueError, match="11 features"):
         fit([np.zeros((3, 4))], [np.zeros(3, bool)])
+    nothing_right = fit(per_image, [np.zeros(10, bool) for _ in per_image])  # no image teaches an order
+    assert not nothing_right.weights.any()  # all ties: the plain order
 
 
-def test_measure_pairs_each_fold_with_the_cross_validations_own_scores(tmp_path, capsys):
-    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
-                      init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0.2,
-                      progress=False, eval_every=10, out=tmp_path / "cv")
-    cv = cross_validate(cfg, folds=[1, 4])
-    summary = measure(tmp_path / "cv", DEMO_ROOT)
-    assert [f["fold"] for f in summary["folds"]] == [1, 4]
-    for fold, last in zip(summary["folds"], cv["last_step"]["per_fold"]):
-        # the plain top-1 is the one cv scored, image by image
-        assert fold["test"]["plain"] == sum(i["correct"] for i in last["per_image"])
-        assert fold["validation"]["plain"] == sum(i["correct"] for i in last["validation"]["per_image"])
-        for part in ("test", "validation"):
-            p = fold[part]
-            assert p["reranked"] - p["plain"] == len(p["fixed"]) - len(p["broken"])
-        assert not set(fold["test"]["fixed"]) & {i["id"] for i in last["per_image"] if i["correct"]}
-    tested = summary["test"]
-    assert tested["images"] == 12 and tested["p"] == sign_test(tested["fixed"], tested["broken"])
-    # the mean over folds, as cv's summary gives it: its own plain mean is cv's last-step accuracy
-    assert tested["plain_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
-    capsys.readouterr()  # what cv printed
-    assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
-    assert json.loads((tmp_path / "cv" / "rerank.json").read_text()) == json.loads(json.dumps(summary))
-    printed = capsys.readouterr().out
-    assert printed.splitlines()[0].startswith(f"fold 1: test {summary['folds'][0]['test']['plain']} -> ")
-    assert (f"test, 2 folds: top-1 {100 * tested['plain_top1']['mean']:.1f} -> "
-            f"{100 * tested['reranked_top1']['mean']:.1f} ± ") in printed
-    assert f"sign test p = {tested['p']:.2f}" in printed
-    assert main(["cv-rerank", str(tmp_path), "--dataset", str(DEMO_ROOT)]) == 2
-    assert "holds no fold<F>/last.pt" in capsys.readouterr().err
-
-
-def test_folds_add_up_per_image_and_average_per_fold():
-    parts = [{"images": 20, "plain": 15, "reranked": 18, "fixed": ["a", "b", "c"], "broken": []},
-             {"images": 10, "plain": 9, "reranked": 8, "fixed": [], "broken": ["d"]}]
-    t = total(parts)
-    assert (t["images"], t["plain"], t["reranked"], t["fixed"], t["broken"]) == (30, 24, 26, 3, 1)
-    assert t["p"] == 0.625  # 2 * (1 + 4) / 16
-    assert t["plain_top1"] == pytest.approx({"mean": 0.825, "std": 0.075})  # 75 and 90 %
-    assert t["reranked_top1"] == pytest.approx({"mean": 0.85, "std": 0.05})  # 90 and 80 %
-    assert t["change"] == pytest.approx({"mean": 0.025, "std": 0.125})  # +15 and -10 points

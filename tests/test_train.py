@@ -7,12 +7,13 @@ from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.evaluate import evaluate_items
-from grasp_viz.detector import Detector, checkpoint_dict
+from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector, checkpoint_dict
 from grasp_viz.loss import fcgn_loss
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.rerank import fit_on
 from grasp_viz.splits import image_folds, object_folds, read_object_map
-from grasp_viz.train import TrainConfig, get_lr, split_ids, train
+from grasp_viz.train import TrainConfig, get_lr, split_ids, train, train_or_resume
 
 IDS = open_cornell(DEMO_ROOT).ids
 OBJECTS = read_object_map(DEMO_ROOT / "objects.txt")
@@ -243,6 +244,28 @@ def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at
     last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     assert "ema" in last and last["history"][-1]["val_ema"] == pytest.approx(
         torch.load(tmp_path / "run" / "ema.pt", weights_only=True)["metrics"]["val_top1"])
+
+
+def test_training_fits_the_reranker_on_its_full_images_into_every_checkpoint(tmp_path, capsys):
+    # from the shipped weights at lr ~0: candidates that pass the metric, so the fit has both labels
+    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, warmup=1, init=DEFAULT_CHECKPOINT, lr=1e-12,
+                      out=tmp_path / "run", progress=False, val_fraction=0.3, ema=0.5)
+    kept = train(cfg)
+    assert "re-ranker fitted on the 20 full training images into best.pt, last.pt, ema.pt" in capsys.readouterr().out
+    items = cornell_items(open_cornell(DEMO_ROOT), Detector.load(kept).meta["ids"]["train"])
+    for name in ("best.pt", "last.pt", "ema.pt"):
+        path = tmp_path / "run" / name
+        # the fit on the model's own candidates of its training images, as rerank.fit_on makes it
+        assert Detector.load(path).reranker.to_json() == fit_on(Detector.load(path, rerank=False), items).to_json(), name
+    assert "reranker" not in Detector.load(kept).meta  # read into Detector.reranker, not shown as metadata
+    # killed while it fitted: the next call of the same run fits what is missing, and only that
+    fitted = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    torch.save({k: v for k, v in fitted.items() if k != "reranker"}, tmp_path / "run" / "last.pt")
+    assert train_or_resume(cfg) == kept
+    assert "kept, not retrained\nre-ranker fitted on the 20 full training images into last.pt\n" in capsys.readouterr().out
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["reranker"] == fitted["reranker"]
+    train(replace(cfg, out=tmp_path / "plain", rerank=False, ema=0.0))
+    assert all(Detector.load(tmp_path / "plain" / name).reranker is None for name in ("best.pt", "last.pt"))
 
 
 def test_the_ignore_band_is_wired_into_training(tmp_path):

@@ -366,13 +366,14 @@ def measure_reranker(run, dataset) -> dict:
                            "fixed": [i for i in plain if reranked[i] and not plain[i]],
                            "broken": [i for i in plain if plain[i] and not reranked[i]]}
         folds.append(entry)
-    return {"run": str(run), "folds": folds, **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
+    return {"run": str(run), "folds": folds,
+            **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
 
 
 def reranker_total(parts: list[dict]) -> dict:
-    """Folds' parts (``measure_reranker``'s) together: the counts, the sign test ``p`` of all images fixed
-    against all broken, and, per fold as cv's summary gives it, the mean and std of the plain and
-    the re-ranked top-1 and of their change."""
+    """Folds' parts (``measure_reranker``'s) together: the counts, the sign test ``p`` of all
+    images fixed against all broken, and, per fold as cv's summary gives it, the mean and std of
+    the plain and the re-ranked top-1 and of their change."""
     fixed, broken = sum(len(p["fixed"]) for p in parts), sum(len(p["broken"]) for p in parts)
     plain, reranked = (np.array([p[key] / p["images"] for p in parts]) for key in ("plain", "reranked"))
     return {"images": sum(p["images"] for p in parts), "plain": sum(p["plain"] for p in parts),

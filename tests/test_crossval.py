@@ -60,10 +60,11 @@ def unlisted_shipped_weights(path: Path) -> Path:
 
 
 def test_the_fit_is_each_last_step_on_its_own_training_images(tmp_path):
-    # from the shipped weights with lr ~0, so that the scores are not all 0 as from random weights
+    # from the shipped weights with lr ~0, so that the scores are not all 0 as from random weights;
+    # without the re-ranker, which on the demo scenes it trained on gets them all right
     cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
                       init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0,
-                      progress=False, eval_every=10, out=tmp_path / "cv")
+                      progress=False, eval_every=10, out=tmp_path / "cv", rerank=False)
     summary = cross_validate(cfg, folds=[0, 3])
     last, data, scores = summary["last_step"], open_cornell(DEMO_ROOT), []
     for fold, fit in zip([0, 3], last["fit"]["per_fold"]):
@@ -81,8 +82,8 @@ def test_the_fit_is_each_last_step_on_its_own_training_images(tmp_path):
 def test_the_last_step_and_the_ema_are_scored_on_the_validation_part_per_image(tmp_path):
     cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
                       init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0.2,
-                      progress=False, eval_every=10, out=tmp_path / "cv", ema=0.5)
-    summary = cross_validate(cfg, folds=[2])
+                      progress=False, eval_every=10, out=tmp_path / "cv", ema=0.5, rerank=False)
+    summary = cross_validate(cfg, folds=[2])  # (no re-ranker: it gets all 5 right, see above)
     _, val_ids, test_ids = split_ids(replace(cfg, fold=2), open_cornell(DEMO_ROOT).ids)
     assert len(val_ids) == 5 and not set(val_ids) & set(test_ids)
     expected = evaluate_items(Detector.load(tmp_path / "cv" / "fold2" / "last.pt"),

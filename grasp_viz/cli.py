@@ -64,11 +64,19 @@ def cmd_cv(args: argparse.Namespace) -> None:
 
 def cmd_cv_rerank(args: argparse.Namespace) -> None:
     from grasp_viz.cornell import atomic_write_text
-    from grasp_viz.crossval import measure_reranker, reranker_report
+    from grasp_viz.crossval import measure_reranker, reranker_pooled, reranker_report
 
-    summary = measure_reranker(args.folder, args.dataset)
-    atomic_write_text(args.folder / "rerank.json", json.dumps(summary, indent=1) + "\n")
-    print(json.dumps(summary, indent=1) if args.json else reranker_report(summary))
+    summaries = []
+    for folder in args.folders:
+        summaries.append(measure_reranker(folder, args.dataset))
+        atomic_write_text(folder / "rerank.json", json.dumps(summaries[-1], indent=1) + "\n")
+    if len(summaries) == 1:
+        print(json.dumps(summaries[0], indent=1) if args.json else reranker_report(summaries[0]))
+        return
+    pooled = reranker_pooled(summaries)
+    print(json.dumps({"runs": summaries, "pooled": pooled}, indent=1) if args.json else "\n\n".join(
+        [f"{s['run']}:\n{reranker_report(s)}" for s in summaries]
+        + [f"{pooled['run']}:\n{reranker_report(pooled, per_fold=False)}"]))
 
 
 def cmd_cv_compare(args: argparse.Namespace) -> None:
@@ -325,8 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_cv_compare)
 
     p = sub.add_parser("cv-rerank", help="a learned re-ranker of each image's 10 best candidates, fitted per fold "
-                       "on its training images, against the plain top-1 (writes RUN/rerank.json)")
-    p.add_argument("folder", type=Path, metavar="RUN", help="a grasp-viz cv output folder (RUN/fold<F>/last.pt)")
+                       "on its training images, against the plain top-1 (writes RUN/rerank.json; several "
+                       "runs are also pooled)")
+    p.add_argument("folders", type=Path, nargs="+", metavar="RUN",
+                   help="grasp-viz cv output folders (RUN/fold<F>/last.pt)")
     p.add_argument("--dataset", required=True, help="the Cornell root the run was made on")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_cv_rerank)

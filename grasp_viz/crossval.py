@@ -383,14 +383,23 @@ def reranker_total(parts: list[dict]) -> dict:
                for key, v in (("plain_top1", plain), ("reranked_top1", reranked), ("change", reranked - plain))}}
 
 
-def reranker_report(summary: dict) -> str:
-    """The lines ``grasp-viz cv-rerank`` prints (``measure_reranker``'s summary)."""
+def reranker_pooled(summaries: list[dict]) -> dict:
+    """Several runs' ``measure_reranker`` summaries as one: every fold of every run in one
+    ``reranker_total`` per part (e.g. a rule over two seeds' validation parts)."""
+    folds = [f for s in summaries for f in s["folds"]]
+    return {"run": f"pooled over {len(summaries)} runs", "folds": folds,
+            **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
+
+
+def reranker_report(summary: dict, per_fold: bool = True) -> str:
+    """The lines ``grasp-viz cv-rerank`` prints (``measure_reranker``'s or ``reranker_pooled``'s
+    summary): per fold, then the totals."""
     def counts(part: dict, fixed: int, broken: int) -> str:
         return f"{part['plain']} -> {part['reranked']} of {part['images']} ({fixed} fixed, {broken} broken)"
 
     lines = [f"fold {f['fold']}: " + "; ".join(
         f"{name} {counts(f[name], len(f[name]['fixed']), len(f[name]['broken']))}" for name in ("test", "validation"))
-        for f in summary["folds"]]
+        for f in summary["folds"]] if per_fold else []
     for name in ("test", "validation"):
         t = summary[name]
         lines.append(f"{name}, {len(summary['folds'])} folds: top-1 {100 * t['plain_top1']['mean']:.1f} -> "

@@ -47,8 +47,8 @@ def features(prediction, image_size: tuple[int, int]) -> tuple[np.ndarray, np.nd
 
     cluster: the sum of the scores of the ``POOL`` best candidates that agree with this one
     (``metric.agree``, the TTA rule: Jaccard > 0.5 and angle < 15 deg; itself included); the
-    offsets are eq. (2)'s raw ``t``; centre_distance: from the image centre (the centre crop's), in units of 160 px; gap:
-    the best score minus this one's.
+    offsets are eq. (2)'s raw ``t``; centre_distance: from the image centre (the centre crop's),
+    in units of 160 px; gap: the best score minus this one's.
 
     Returns:
         ``(K',)`` candidate indices, best first, and ``(K', F)`` float64 (K' <= K).

@@ -11,7 +11,7 @@ from grasp_viz.cornell import open_cornell
 from grasp_viz.cli import main
 from grasp_viz.compare import sign_test
 from grasp_viz.crossval import (cross_validate, held_out, measure_reranker, pair_folds, pairs_report, pooled, read_summary,
-                                report, reranker_total)
+                                report, reranker_pooled, reranker_total)
 from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
 from grasp_viz.evaluate import evaluate_items
@@ -383,8 +383,9 @@ def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, caps
         assert set(fold["test"]["fixed"]) <= {i["id"] for i in last["per_image"] if i["correct"]}
     tested = summary["test"]
     assert tested["images"] == 12 and tested["p"] == sign_test(tested["fixed"], tested["broken"])
-    # the mean over folds, as cv's summary gives it: its own plain mean is cv's last-step accuracy
-    assert tested["plain_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
+    # the mean over folds, as cv's summary gives it: the re-ranked mean is cv's last-step accuracy
+    # (the checkpoints' own re-rankers are the same fits)
+    assert tested["reranked_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
     capsys.readouterr()  # what cv printed
     assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
     assert json.loads((tmp_path / "cv" / "rerank.json").read_text()) == json.loads(json.dumps(summary))
@@ -393,6 +394,15 @@ def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, caps
     assert (f"test, 2 folds: top-1 {100 * tested['plain_top1']['mean']:.1f} -> "
             f"{100 * tested['reranked_top1']['mean']:.1f} ± ") in printed
     assert f"sign test p = {tested['p']:.2f}" in printed
+    # two runs (here the same one twice): each reported, then every fold of both pooled
+    assert main(["cv-rerank", str(tmp_path / "cv"), str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count(f"{tmp_path / 'cv'}:\n") == 2 and "pooled over 2 runs:\ntest, 4 folds: " in printed
+    assert (f"validation, 4 folds: top-1 {100 * summary['validation']['plain_top1']['mean']:.1f} -> "
+            f"{100 * summary['validation']['reranked_top1']['mean']:.1f}") in printed
+    pooled = reranker_pooled([summary, summary])["test"]
+    assert (pooled["fixed"], pooled["broken"], pooled["images"]) == (2 * tested["fixed"], 2 * tested["broken"], 24)
+    assert pooled["p"] == sign_test(2 * tested["fixed"], 2 * tested["broken"])
     assert main(["cv-rerank", str(tmp_path), "--dataset", str(DEMO_ROOT)]) == 2
     assert "holds no fold<F>/last.pt" in capsys.readouterr().err
 

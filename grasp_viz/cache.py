@@ -4,8 +4,9 @@ One file per image, model and input (``PredictionCache``)::
 
     <directory>/v<VERSION>-<grasp-viz version>/<model hash>-<crop|full>-<cpu|cuda>[-tta]/<image key>.npz
 
-* ``model_hash``: SHA-256 of the architecture, the anchors and every weight, so a retrained
-  checkpoint saved under an old name gets a folder of its own; test-time augmentation
+* ``model_hash``: SHA-256 of the architecture, the anchors, every weight and the re-ranker
+  applied (``Detector.reranker``), so a retrained checkpoint saved under an old name gets a
+  folder of its own, and so does a model loaded with ``rerank=False``; test-time augmentation
   (``Detector.tta``) scores differently, so it has a folder of its own too;
 * ``image_key``: SHA-256 of the image file's resolved path, inode, size and modification
   time -- an image rewritten in place gets a new key, and a lookup decodes nothing;
@@ -19,10 +20,10 @@ matching against the GTs are recomputed from it for each labels revision, so a c
 never meets a stale score, nor costs an inference.
 
 A file holds ``grasps (A, 5)``, ``scores (A,)`` and ``deltas (A, 5)`` float64 (as the
-prediction has them: a hit is bit for bit a fresh run), ``inside (A,)`` bool, ``grid (2,)``
+prediction has them: a hit is bit for bit a fresh run), ``inside (A,)`` bool, ``ranked (K,)``
+int64 the re-ranker's order (``Prediction.ranked``; ``(0,)`` where none applies), ``grid (2,)``
 and ``image_size (2,)`` ``(H, W)``, and ``meta``, a JSON string of the key it was written
-under. The anchors are the model's own (``Detector.anchor_boxes``), not stored, and so is the
-re-ranker's order (``Detector.ranked``: a few milliseconds, recomputed at each load). Writes go
+under. The anchors are the model's own (``Detector.anchor_boxes``), not stored. Writes go
 to a temporary file in the same folder, then ``os.replace``: a reader sees the old file or
 the new one, never half of one. A file that does not load or check -- truncated, foreign,
 written under another key, wrong shapes, non-finite -- is logged as a warning and ignored,
@@ -45,12 +46,14 @@ import numpy as np
 
 from grasp_viz import __version__
 from grasp_viz.detector import Detector, Prediction
+from grasp_viz.rerank import K
 
 log = logging.getLogger(__name__)
 
 # Of the file format and of predict's arithmetic; a new one starts a new folder. 2: predict runs
-# the network with its batch norms folded (network.fused), which rounds differently from 1.
-VERSION = 2
+# the network with its batch norms folded (network.fused), which rounds differently from 1;
+# 3: a file holds the re-ranker's order.
+VERSION = 3
 
 
 def default_cache_dir() -> Path:
@@ -59,10 +62,12 @@ def default_cache_dir() -> Path:
 
 
 def model_hash(detector: Detector) -> str:
-    """SHA-256 (hex) of a detector's backbone, anchor config and weights, in state-dict order."""
+    """SHA-256 (hex) of a detector's backbone, anchor config, re-ranker and weights (in
+    state-dict order)."""
     h = hashlib.sha256()
+    reranker = None if detector.reranker is None else detector.reranker.to_json()
     h.update(json.dumps({"backbone": detector.model.backbone_name, "k": detector.model.k,
-                         "anchors": asdict(detector.anchors)}, sort_keys=True).encode())
+                         "anchors": asdict(detector.anchors), "reranker": reranker}, sort_keys=True).encode())
     for name, value in detector.model.state_dict().items():
         value = value.detach().cpu().contiguous()
         h.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
@@ -89,6 +94,7 @@ class PredictionCache:
         self._meta = {"version": VERSION, "grasp_viz": __version__, "model": self.model,
                       "input": "full" if full_image else "crop", "device": device, "tta": detector.tta}
         self._save_failed = False
+        self._ranks = detector.ranked_input(full_image)  # whether its predictions have a re-ranked order
 
     def _where(self, image_path) -> tuple[Path, dict]:
         """The file of an image's prediction, and the key it must have been written under."""
@@ -112,7 +118,8 @@ class PredictionCache:
 
     def _read(self, path: Path, meta: dict) -> tuple[Prediction, tuple[int, int]]:
         with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in ("meta", "grasps", "scores", "deltas", "inside", "grid", "image_size")}
+            arrays = {key: data[key] for key in ("meta", "grasps", "scores", "deltas", "inside", "ranked", "grid",
+                                                 "image_size")}
         found = json.loads(str(arrays["meta"]))
         if found != meta:
             raise ValueError(f"written under another key: {found}")
@@ -133,9 +140,15 @@ class PredictionCache:
             raise ValueError("non-finite values")
         if ((arrays["scores"] < 0) | (arrays["scores"] > 1)).any():
             raise ValueError("scores outside [0, 1]")
+        ranked = arrays["ranked"]
+        count = len(ranked) if ranked.ndim == 1 else -1
+        if ranked.dtype != np.int64 or not (0 < count <= K if self._ranks else count == 0) \
+                or ((ranked < 0) | (ranked >= a)).any() or len(np.unique(ranked)) != ranked.size:
+            raise ValueError(f"ranked must be {f'1 to {K} distinct candidates' if self._ranks else 'empty'}, "
+                             f"it is {ranked.dtype} {ranked.shape}")
         prediction = Prediction(arrays["grasps"], arrays["scores"], self.detector.anchor_boxes(size, self.full_image),
-                                arrays["deltas"], arrays["inside"], grid)
-        return self.detector.ranked(prediction, size, self.full_image), size
+                                arrays["deltas"], arrays["inside"], grid, ranked if self._ranks else None)
+        return prediction, size
 
     def save(self, image_path, prediction: Prediction, image_size: tuple[int, int]) -> None:
         """Store a prediction of this model for an ``(H, W)`` image, atomically. A failure to
@@ -148,6 +161,7 @@ class PredictionCache:
             np.savez(buffer, meta=np.array(json.dumps(meta)),
                      grasps=prediction.grasps.astype(np.float64), scores=prediction.scores.astype(np.float64),
                      deltas=prediction.deltas.astype(np.float64), inside=prediction.inside.astype(bool),
+                     ranked=np.zeros(0, np.int64) if prediction.ranked is None else prediction.ranked.astype(np.int64),
                      grid=np.array(prediction.grid, np.int64), image_size=np.array(image_size, np.int64))
             self.folder.mkdir(parents=True, exist_ok=True)
             temp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")

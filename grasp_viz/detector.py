@@ -207,9 +207,10 @@ class Detector:
         h, w = net_input.shape[:2]
         views = tta_views((h, w)) if self.tta else [np.eye(2, 3)]  # the identity alone: no 8 maps to build
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
-        # The first is the identity: the plain input, not resampled.
+        # The first is the identity: the plain input, not resampled (nor copied, alone).
         pixels = np.stack([net_input] + [
-            cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST) for view in views[1:]])
+            cv2.warpAffine(net_input, view, (w, h), flags=cv2.INTER_NEAREST) for view in views[1:]]) \
+            if self.tta else net_input[None]
         # (V, 3, H, W) uint8, the bytes as they are: the fused copy's first convolution converts
         # and normalises them (network.PixelConv), in the weights' layout and on their device.
         outputs = self.net(torch.from_numpy(pixels).movedim(-1, -3))
@@ -233,9 +234,14 @@ class Detector:
         )
         return self.ranked(prediction, image.shape[:2], full_image)
 
+    def ranked_input(self, full_image: bool = False) -> bool:
+        """Whether the re-ranker applies to predictions of this input: there is one and no
+        test-time augmentation, and the input is the centre crop it was fitted on."""
+        return self.reranker is not None and not self.tta and not full_image
+
     def ranked(self, prediction: Prediction, image_size: tuple[int, int], full_image: bool = False) -> Prediction:
         """``prediction`` with its re-ranker's order (``Prediction.ranked``), where it applies."""
-        if self.reranker is None or self.tta or full_image:
+        if not self.ranked_input(full_image):
             return prediction
         return replace(prediction, ranked=rerank(prediction, image_size, self.reranker))
 

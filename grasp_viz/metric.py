@@ -51,12 +51,27 @@ AGREE_JACCARD = 2 * JACCARD_THRESHOLD
 AGREE_ANGLE = ANGLE_THRESHOLD / 2  # degrees
 
 
-def agree(a, b) -> np.ndarray:
+def agree(a, b, where: np.ndarray | None = None) -> np.ndarray:
     """``(M, N)`` bool: grasps ``a (M, 5)`` and ``b (N, 5)`` are the same grasp by the rule above
-    (``AGREE_JACCARD``, ``AGREE_ANGLE``)."""
+    (``AGREE_JACCARD``, ``AGREE_ANGLE``); ``where (M, N)`` bool: only those pairs are worked out,
+    the others are False."""
     a, b = np.asarray(a, float).reshape(-1, 5), np.asarray(b, float).reshape(-1, 5)
     turned = angle_difference(a[:, None, 4], b[None, :, 4]) < AGREE_ANGLE
+    turned = turned if where is None else turned & where
     return jaccard(a, b, where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
+
+
+def agree_first(grasps, k: int) -> np.ndarray:
+    """``(k, N)`` bool: ``agree(grasps[:k], grasps)`` for ``(N, 5)`` grasps, in about half the
+    polygon work (the re-ranker's 10 of 20 best candidates, 40 folder-01 images: 37 pairs an image
+    instead of 66). The rule is symmetric and a grasp is the same as itself, so only the pairs
+    ``i < j`` are worked out: the ``k x k`` block is mirrored and its diagonal is True (also for
+    a grasp of zero area, which ``agree`` would call no grasp)."""
+    grasps = np.asarray(grasps, float).reshape(-1, 5)
+    k = min(k, len(grasps))
+    out = agree(grasps[:k], grasps, where=np.arange(len(grasps))[None, :] > np.arange(k)[:, None])
+    out[:, :k] |= out[:, :k].T | np.eye(k, dtype=bool)
+    return out
 
 
 def top1_overlaps(top1, gts_per_image) -> list[Overlap]:

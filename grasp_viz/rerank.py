@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from grasp_viz.metric import agree, is_correct
+from grasp_viz.metric import agree_first, is_correct
 
 K = 10  # candidates re-ranked per image: the right grasp is among the 10 best for ~100 %
 POOL = 20  # the cluster feature counts agreement among this many best candidates
@@ -46,7 +46,7 @@ def features(prediction, image_size: tuple[int, int]) -> tuple[np.ndarray, np.nd
     """The ``K`` best candidates of one image and their features (``FEATURES``).
 
     cluster: the sum of the scores of the ``POOL`` best candidates that agree with this one
-    (``metric.agree``, the TTA rule: Jaccard > 0.5 and angle < 15 deg; itself included); the
+    (``metric.agree_first``, the TTA rule: Jaccard > 0.5 and angle < 15 deg; itself included); the
     offsets are eq. (2)'s raw ``t``; centre_distance: from the image centre (the centre crop's),
     in units of 160 px; gap: the best score minus this one's.
 
@@ -56,7 +56,7 @@ def features(prediction, image_size: tuple[int, int]) -> tuple[np.ndarray, np.nd
     pool = candidates(prediction)
     top = pool[:K]
     grasps, scores, deltas = prediction.grasps[top], prediction.scores[top], prediction.deltas[top]
-    cluster = agree(grasps, prediction.grasps[pool]) @ prediction.scores[pool]  # (K',)
+    cluster = agree_first(prediction.grasps[pool], len(top)) @ prediction.scores[pool]  # (K',): top is pool[:K]
     h, w = image_size
     centre = grasps[:, :2] - np.array([(w - 1) / 2, (h - 1) / 2])
     p = np.clip(scores, 1e-6, 1 - 1e-6)

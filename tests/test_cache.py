@@ -73,18 +73,36 @@ def test_a_hit_is_the_fresh_prediction_bit_for_bit(detector, root, tmp_path):
     assert [p.suffix for p in cache.folder.iterdir()] == [".npz"]  # written atomically: no temporary file left
 
 
-def test_a_hit_is_ordered_by_the_detectors_reranker_as_a_fresh_run_is(detector, root, tmp_path):
+def by_rank(detector) -> Detector:
+    """``detector`` with a re-ranker that puts the 10th best by score first."""
     weights = np.zeros(len(FEATURES))
-    weights[FEATURES.index("rank")] = 1.0  # the 10 best by score, the 10th first
-    reranked = replace(detector, reranker=Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights))
+    weights[FEATURES.index("rank")] = 1.0
+    return replace(detector, reranker=Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights))
+
+
+def test_a_hit_holds_the_reranked_order_of_the_fresh_run_and_reranks_nothing(detector, root, tmp_path, monkeypatch):
+    reranked = by_rank(detector)
     image = load_image(root / "pcd0000r.png")
     fresh = reranked.predict(image)
     assert fresh.ranked is not None and fresh.order()[0] != detector.predict(image).order()[0]
     cache = PredictionCache(tmp_path / "cache", reranked, full_image=False)
     cache.save(root / "pcd0000r.png", fresh, image.shape[:2])
+    monkeypatch.setattr("grasp_viz.detector.rerank", None)  # a hit must not compute the order again
     hit, _ = cache.load(root / "pcd0000r.png")
     assert_same(hit, fresh)
-    assert hit.ranked.tolist() == fresh.ranked.tolist()
+    assert hit.ranked.dtype == np.int64 and hit.ranked.tolist() == fresh.ranked.tolist()
+    # the same weights without the re-ranker, or with another, are other models: their own folders
+    plain = PredictionCache(tmp_path / "cache", detector, full_image=False)
+    other = replace(reranked, reranker=replace(reranked.reranker, weights=-reranked.reranker.weights))
+    assert len({cache.folder, plain.folder, PredictionCache(tmp_path / "cache", other, False).folder}) == 3
+    assert plain.load(root / "pcd0000r.png") is None
+    path = cache._where(root / "pcd0000r.png")[0]
+    arrays = dict(np.load(path))
+    bad = [np.array(v, np.int64) for v in ([3, 600, 2], [3, 3], [], list(range(11)), 3)]  # out of range, twice, ...
+    for ranked in bad + [np.array([3.0, 1.0])]:
+        with open(path, "wb") as f:
+            np.savez(f, **{**arrays, "ranked": ranked})
+        assert cache.load(root / "pcd0000r.png") is None, ranked
 
 
 def test_the_key_is_the_weights_the_input_and_the_image_file(detector, root, tmp_path, caplog):
@@ -118,6 +136,12 @@ def write_bad(kind: str, cache: PredictionCache, root, detector):
         arrays["grasps"][7, 2] = np.nan
         with open(target, "wb") as f:
             np.savez(f, **arrays)
+    elif kind == "a re-ranked order":  # from a model with a re-ranker; this one has none
+        with np.load(target) as data:
+            arrays = dict(data)
+        arrays["ranked"] = np.array([3, 1, 2], np.int64)
+        with open(target, "wb") as f:
+            np.savez(f, **arrays)
     elif kind == "wrong shape":
         with np.load(target) as data:
             arrays = dict(data)
@@ -127,7 +151,7 @@ def write_bad(kind: str, cache: PredictionCache, root, detector):
     return target
 
 
-@pytest.mark.parametrize("kind", ["garbage", "truncated", "another image's", "NaN", "wrong shape"])
+@pytest.mark.parametrize("kind", ["garbage", "truncated", "another image's", "NaN", "wrong shape", "a re-ranked order"])
 def test_a_bad_cache_file_is_ignored_with_a_warning_and_rebuilt(kind, detector, root, tmp_path, caplog):
     cache_dir = tmp_path / "cache"
     first = Session(open_entries(root), counted(detector), cache_dir=cache_dir)

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from grasp_viz.geometry import jaccard
-from grasp_viz.metric import accuracy, images_correct, is_correct, overlap, paper_tables, top1_overlaps
+from grasp_viz.metric import (accuracy, agree, agree_first, images_correct, is_correct, overlap, paper_tables,
+                              top1_overlaps)
 
 GT = np.array([[100.0, 100, 40, 20, 0]])
 
@@ -75,3 +76,22 @@ def test_images_correct_is_the_metric_of_each_image_at_once():
     many = [overlap(np.c_[rng.uniform(90, 110, 2)[None], [[40, 20, rng.uniform(-30, 30)]]], gts) for _ in range(50)]
     for j, a in ((0.25, 30), (0.5, 10), (0.1, 45)):
         assert images_correct(many, j, a).tolist() == [bool(o.correct(j, a).any()) for o in many]
+
+
+def test_agree_by_hand_and_agree_first_is_agree_on_half_the_pairs():
+    grasps = np.array([[100, 100, 40, 20, 0],  # 0
+                       [102, 100, 40, 20, 10],  # 1: 2 px and 10 deg from 0 (Jaccard 0.78)
+                       [100, 100, 40, 20, 20],  # 2: 20 deg from 0 (over 15), 10 from 1
+                       [112, 100, 40, 20, 0],  # 3: 12 px along 0: Jaccard 28 / 52, over 0.5; from 1 too
+                       [116, 100, 40, 20, 0],  # 4: 16 px along 0: Jaccard 24 / 56, under
+                       [100, 100, 40, 20, 179]])  # 5: 1 deg from 0 across +-90
+    expected = np.array([[1, 1, 0, 1, 0, 1], [1, 1, 1, 1, 0, 1], [0, 1, 1, 0, 0, 0]], dtype=bool)
+    assert (agree(grasps[:3], grasps) == expected).all()
+    assert (agree(grasps[:3], grasps, where=np.eye(3, 6, dtype=bool)) == np.eye(3, 6, dtype=bool)).all()
+    assert (agree_first(grasps, 3) == expected).all()
+    rng = np.random.default_rng(0)  # a crowd of near copies, as a prediction's best candidates are
+    crowd = np.column_stack([rng.normal(160, 4, 20), rng.normal(160, 4, 20), rng.uniform(30, 50, 20),
+                             rng.uniform(15, 25, 20), rng.normal(0, 10, 20)])
+    for k in (1, 10, 20, 25):
+        assert (agree_first(crowd, k) == agree(crowd[:k], crowd)).all()
+    assert 0.2 < agree(crowd, crowd).mean() < 0.8  # the crowd is neither all one grasp nor none

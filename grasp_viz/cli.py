@@ -121,7 +121,7 @@ def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None
         print(f"grasp-viz eval: {coverage(*matched(loaded, names, predictions), len(names))}", file=sys.stderr)
         return evaluate_predictions(items, loaded, names)
     detector = Detector.load(checkpoint, args.device, args.tta, args.rerank)
-    if detector.reranker is not None and not args.tta and not args.full_image:
+    if detector.ranked_input(args.full_image):
         print(f"grasp-viz eval: {detector.meta['path']}: its re-ranker orders each image's 10 best candidates "
               "(--no-rerank: the paper's order)", file=sys.stderr)
     if "trained_on" not in detector.meta:

@@ -232,18 +232,14 @@ class Detector:
             inside=inside[0],
             grid=outputs["grid"],
         )
-        return self.ranked(prediction, image.shape[:2], full_image)
+        if self.ranked_input(full_image):
+            prediction = replace(prediction, ranked=rerank(prediction, image.shape[:2], self.reranker))
+        return prediction
 
     def ranked_input(self, full_image: bool = False) -> bool:
-        """Whether the re-ranker applies to predictions of this input: there is one and no
-        test-time augmentation, and the input is the centre crop it was fitted on."""
+        """Whether the re-ranker orders predictions of this input (``Prediction.ranked``): there
+        is one and no test-time augmentation, and the input is the centre crop it was fitted on."""
         return self.reranker is not None and not self.tta and not full_image
-
-    def ranked(self, prediction: Prediction, image_size: tuple[int, int], full_image: bool = False) -> Prediction:
-        """``prediction`` with its re-ranker's order (``Prediction.ranked``), where it applies."""
-        if not self.ranked_input(full_image):
-            return prediction
-        return replace(prediction, ranked=rerank(prediction, image_size, self.reranker))
 
 
 def checkpoint_dict(model: FCGN, anchors: AnchorConfig, **extra) -> dict:

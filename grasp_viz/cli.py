@@ -202,7 +202,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     from grasp_viz.app import serve
 
     serve(args.dataset, args.checkpoint, args.host, args.port, args.full_image, args.labels, args.predictions,
-          device=args.device, tta=args.tta, compare=args.compare, cache=args.cache)
+          device=args.device, tta=args.tta, compare=args.compare, cache=args.cache, rerank=args.rerank)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -392,6 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction cache: reopening a dataset runs no network (default: $XDG_CACHE_HOME/grasp-viz/predictions)")
     device_option(p)
     tta_option(p)
+    rerank_option(p)
     p.set_defaults(run=cmd_serve)
 
     p = sub.add_parser("bench", help="speed figures: medians and ratios measured side by side")

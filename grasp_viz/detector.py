@@ -155,6 +155,9 @@ class Detector:
     # Orders each centre-crop prediction's best candidates (``Prediction.ranked``) where there
     # is no test-time augmentation: it was fitted on plain scores of the crop (rerank.py).
     reranker: Reranker | None = None
+    # The user's choice (``--no-rerank``: False), kept apart from ``reranker``, which is also
+    # None for a checkpoint that has none: ``load_like`` carries it to the next checkpoint.
+    rerank: bool = True
     # What predict runs: ``model`` with its batch norms and input normalisation folded
     # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
     # weights change later needs a new Detector.
@@ -182,7 +185,12 @@ class Detector:
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer", "reranker")}
         meta["path"] = str(path)
         reranker = Reranker.from_json(checkpoint["reranker"], path) if rerank and "reranker" in checkpoint else None
-        return cls(model, anchors, meta, tta, reranker)
+        return cls(model, anchors, meta, tta, reranker, rerank)
+
+    def load_like(self, path: str | Path) -> "Detector":
+        """Another checkpoint as this one was loaded: on its device, with its test-time
+        augmentation and its re-ranker choice (a retrain's model, ``serve --compare``'s B)."""
+        return Detector.load(path, str(next(self.model.parameters()).device), self.tta, self.rerank)
 
     def grid(self, image_size: tuple[int, int], full_image: bool = False) -> tuple[int, int]:
         """The ``(H, W)`` feature grid for an image of ``image_size``: the network input over the

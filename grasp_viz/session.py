@@ -332,16 +332,16 @@ class Session:
             self._disk = self._disk_cache(detector)
 
 
-def second_model(session: Session, path, device: str = "auto") -> Session:
+def second_model(session: Session, path) -> Session:
     """Model B of a comparison (``serve --compare PATH``): a checkpoint, or another detector's
     predictions (a ``.json`` file, ``compare.is_predictions_file``), on ``session``'s images,
-    labels, input, test-time augmentation and disk cache. Score it as A is: ``result`` per
-    image, in the background."""
+    labels, input and disk cache, loaded as A was (``Detector.load_like``: device, test-time
+    augmentation, re-ranker choice). Score it as A is: ``result`` per image, in the background."""
     path = Path(path)
     if is_predictions_file(path):
         detector, external, name = session.detector, load_predictions(path), f"predictions {path.name}"
     else:
-        detector, external, name = Detector.load(path, device, session.detector.tta), None, path.name
+        detector, external, name = session.detector.load_like(path), None, path.name
     return Session(session.entries, detector, session.full_image, session.labels, name, external, session.cache_dir)
 
 

@@ -148,6 +148,50 @@ def test_serve_reports_the_port_it_really_took_and_stops(capsys, tmp_path):
     assert not thread.is_alive() and "grasp-viz stopped" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("flags", [[], ["--no-rerank"]])
+def test_serve_applies_the_checkpoints_reranker_to_a_and_b_unless_told_not_to(flags, capsys, tmp_path, monkeypatch):
+    import grasp_viz.app
+    from grasp_viz.cli import main
+    from grasp_viz.detector import checkpoint_dict
+    from grasp_viz.rerank import FEATURES, Reranker
+
+    checkpoint = tmp_path / "model.pt"
+    weights = np.zeros(len(FEATURES))
+    weights[FEATURES.index("log_w")] = -1.0  # the narrowest of the 10 best first: not the score's order
+    reranker = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights).to_json()
+    torch.manual_seed(0)
+    model = FCGN()
+    torch.nn.init.normal_(model.reg_head.bias, std=0.3)  # each of the k anchors its own width
+    torch.save(checkpoint_dict(model, AnchorConfig(), reranker=reranker), checkpoint)
+    apps, ready, stop = [], threading.Event(), threading.Event()
+    real_app, real_serve = grasp_viz.app.App, grasp_viz.app.serve
+    monkeypatch.setattr(grasp_viz.app, "App", lambda *a, **kw: apps.append(real_app(*a, **kw)) or apps[-1])
+    monkeypatch.setattr(grasp_viz.app, "serve", lambda *a, **kw: real_serve(*a, ready=ready, stop=stop, **kw))
+    image = DEMO_ROOT / "pcd0003r.png"
+    thread = threading.Thread(target=main, args=(["serve", "--dataset", str(image), "--checkpoint", str(checkpoint),
+                                                  "--compare", str(checkpoint), "--port", "0",
+                                                  "--cache", str(tmp_path / "cache"), *flags],))
+    thread.start()
+    try:
+        assert ready.wait(60)
+        (app,) = apps
+        ranked = not flags
+        assert (app.session.detector.reranker is not None, app.compare.detector.reranker is not None) == (ranked,) * 2
+        assert (f"{checkpoint}: its re-ranker orders each image's 10 best" in capsys.readouterr().out) == ranked
+        # what the tool shows, A and B: the re-ranker's order of the 10 best first, or the score's
+        for session in (app.session, app.compare):
+            scored = session.scored(session.entries[0].id)
+            assert (scored.prediction.ranked is not None) == ranked
+            by_score = scored.prediction.score_order()[:10]
+            expected = scored.prediction.ranked if ranked else by_score
+            assert scored.order[:10].tolist() == expected.tolist() and sorted(expected) == sorted(by_score)
+            assert (expected.tolist() != by_score.tolist()) == ranked
+    finally:
+        stop.set()
+        thread.join(30)
+    assert not thread.is_alive()
+
+
 def test_teaching_mode_walkthrough_and_numbers(app, page):
     from grasp_viz.augment import warp_grasps
     from grasp_viz.detector import input_transform

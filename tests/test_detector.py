@@ -109,6 +109,24 @@ def test_a_checkpoints_reranker_orders_the_ten_best_of_the_crop_and_nothing_else
     assert Detector.load(path).predict(image, full_image=True).ranked is None
 
 
+def test_load_like_keeps_the_tta_and_the_rerank_choice_for_the_next_checkpoint(tmp_path):
+    detector = zero_delta_detector()
+    reranker = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.ones(len(FEATURES))).to_json()
+    torch.save(checkpoint_dict(detector.model, detector.anchors, reranker=reranker), tmp_path / "a.pt")
+    torch.save(checkpoint_dict(detector.model, detector.anchors, reranker=reranker), tmp_path / "b.pt")
+    torch.save(checkpoint_dict(detector.model, detector.anchors), tmp_path / "none.pt")
+    for tta, rerank in ((False, True), (False, False), (True, True)):
+        first = Detector.load(tmp_path / "a.pt", tta=tta, rerank=rerank)
+        after = first.load_like(tmp_path / "b.pt")  # e.g. the model a retrain adopts
+        assert (after.meta["path"], after.tta, after.rerank) == (str(tmp_path / "b.pt"), tta, rerank)
+        assert (after.reranker is not None) == rerank
+        assert next(after.model.parameters()).device == torch.device("cpu")
+    # a checkpoint without a re-ranker in between does not lose the choice for the one after it
+    between = Detector.load(tmp_path / "a.pt").load_like(tmp_path / "none.pt")
+    assert between.reranker is None and between.load_like(tmp_path / "b.pt").reranker is not None
+    assert Detector.load(tmp_path / "none.pt", rerank=False).load_like(tmp_path / "b.pt").reranker is None
+
+
 def test_bad_checkpoint_and_bad_image_give_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
         Detector.load(tmp_path / "missing.pt")

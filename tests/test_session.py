@@ -100,7 +100,7 @@ def test_a_second_model_from_predictions_fixed_broken_both_wrong(detector, tmp_p
 def test_a_second_model_from_a_checkpoint(detector, tmp_path):
     torch.save(checkpoint_dict(FCGN(), AnchorConfig()), tmp_path / "other.pt")
     a = Session(ENTRIES, detector, cache_dir=tmp_path / "cache")
-    b = second_model(a, tmp_path / "other.pt", device="cpu")
+    b = second_model(a, tmp_path / "other.pt")
     assert b.model == "other.pt" and b.external is None and b.cache_dir == a.cache_dir
     assert b.detector.meta["path"] == str(tmp_path / "other.pt")
 

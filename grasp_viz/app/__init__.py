@@ -37,11 +37,12 @@ __all__ = ["App", "Tab", "allowed", "ray_to_pixel", "rectangle_segments", "refus
 def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, full_image: bool = False,
           labels=None, predictions=None, ready: threading.Event | None = None,
           stop: threading.Event | None = None, device: str = "auto", tta: bool = False, compare=None,
-          cache: Path | None = None) -> None:
+          cache: Path | None = None, rerank: bool = True) -> None:
     """Run the tool until Ctrl-C / SIGTERM (or ``stop`` is set). A labelled Cornell root gets
     a label store in ``labels`` (default: ``labels.default_labels_dir``). With ``predictions``
     (a file as ``predict`` writes it) another detector's grasps are shown and scored. ``tta``:
-    the model's test-time augmentation (``detector.py``), kept for the models a retrain adopts.
+    the model's test-time augmentation (``detector.py``) and ``rerank``: apply a checkpoint's
+    re-ranker (``rerank.py``), both kept for the models a retrain adopts and for model B.
     ``compare``: a second checkpoint or predictions file shown beside it (``app/compare.py``).
     ``cache``: the folder of the prediction cache (default ``cache.default_cache_dir()``), so
     that reopening a dataset runs no network."""
@@ -62,7 +63,10 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
     if entries[0].pos is not None:
         store = LabelStore(labels or default_labels_dir(dataset), open_cornell(dataset))
         print(f"label corrections go to {store.directory}")
-    detector = Detector.load(checkpoint, device, tta)
+    detector = Detector.load(checkpoint, device, tta, rerank)
+    if predictions is None and detector.ranked_input(full_image):
+        print(f"{detector.meta['path']}: its re-ranker orders each image's 10 best candidates "
+              "(--no-rerank: the paper's order)")
     name = "shipped" if checkpoint is None or Path(checkpoint).resolve() == DEFAULT_CHECKPOINT.resolve() \
         else Path(checkpoint).name
     external = None
@@ -77,7 +81,7 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
 
     session = Session(entries, detector, full_image=full_image, labels=store, model=name, predictions=external,
                       cache_dir=cache or default_cache_dir())
-    other = None if compare is None else second_model(session, compare, device)
+    other = None if compare is None else second_model(session, compare)
     if other is not None:
         print(f"comparing with {other.model} (B)")
     server = viser.ViserServer(host=host, port=port, verbose=False)

@@ -127,7 +127,7 @@ class RetrainPanel(Panel):
         held out."""
         session = self.app.session
         old = session.detector
-        new = Detector.load(checkpoint, str(next(old.model.parameters()).device), old.tta)
+        new = old.load_like(checkpoint)
         self.comparison = before_after(old, new, session.labels, new.meta.get("ids", {}).get("test", []),
                                        new.meta.get("config", {}).get("split", "image"))
         self.set_model(new, f"{checkpoint.parent.name} (retrained)")

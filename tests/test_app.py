@@ -177,7 +177,9 @@ def test_serve_applies_the_checkpoints_reranker_to_a_and_b_unless_told_not_to(fl
         (app,) = apps
         ranked = not flags
         assert (app.session.detector.reranker is not None, app.compare.detector.reranker is not None) == (ranked,) * 2
-        assert (f"{checkpoint}: its re-ranker orders each image's 10 best" in capsys.readouterr().out) == ranked
+        out = capsys.readouterr().out
+        assert (f"{checkpoint}: its re-ranker orders each image's 10 best" in out) == ranked
+        assert "busy" not in out  # --port 0: any free port, none was busy
         # what the tool shows, A and B: the re-ranker's order of the 10 best first, or the score's
         for session in (app.session, app.compare):
             scored = session.scored(session.entries[0].id)

@@ -86,7 +86,7 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
         print(f"comparing with {other.model} (B)")
     server = viser.ViserServer(host=host, port=port, verbose=False)
     real = server.get_port()
-    if real != port:
+    if port and real != port:  # --port 0 asks for any free port
         print(f"port {port} is busy: viser moved to {real}")
     print(f"grasp-viz serving {len(session.entries)} images from {dataset} at http://{host}:{real}", flush=True)
     app = App(server, session, host, compare=other)

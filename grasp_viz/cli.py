@@ -121,9 +121,8 @@ def evaluation(args: argparse.Namespace, dataset, items, checkpoint: Path | None
         print(f"grasp-viz eval: {coverage(*matched(loaded, names, predictions), len(names))}", file=sys.stderr)
         return evaluate_predictions(items, loaded, names)
     detector = Detector.load(checkpoint, args.device, args.tta, args.rerank)
-    if detector.ranked_input(args.full_image):
-        print(f"grasp-viz eval: {detector.meta['path']}: its re-ranker orders each image's 10 best candidates "
-              "(--no-rerank: the paper's order)", file=sys.stderr)
+    if notice := detector.order_notice(args.full_image):
+        print(f"grasp-viz eval: {notice}", file=sys.stderr)
     if "trained_on" not in detector.meta:
         print("grasp-viz eval: warning: this checkpoint does not record its training images: "
               f"it may have been trained on some of these ({detector.meta['path']})", file=sys.stderr)

@@ -249,6 +249,14 @@ class Detector:
         is one and no test-time augmentation, and the input is the centre crop it was fitted on."""
         return self.reranker is not None and not self.tta and not full_image
 
+    def order_notice(self, full_image: bool = False) -> str | None:
+        """The line ``eval`` and ``serve`` tell the user where the re-ranker orders this input's
+        predictions (``ranked_input``); ``None`` where the paper's order by score stands."""
+        if not self.ranked_input(full_image):
+            return None
+        return (f"{self.meta['path']}: its re-ranker orders each image's 10 best candidates "
+                "(--no-rerank: the paper's order)")
+
 
 def checkpoint_dict(model: FCGN, anchors: AnchorConfig, **extra) -> dict:
     """What a checkpoint holds: weights, the model and anchor config, and ``extra``."""

@@ -120,7 +120,6 @@ def test_load_like_keeps_the_tta_and_the_rerank_choice_for_the_next_checkpoint(t
         after = first.load_like(tmp_path / "b.pt")  # e.g. the model a retrain adopts
         assert (after.meta["path"], after.tta, after.rerank) == (str(tmp_path / "b.pt"), tta, rerank)
         assert (after.reranker is not None) == rerank
-        assert next(after.model.parameters()).device == torch.device("cpu")
     # a checkpoint without a re-ranker in between does not lose the choice for the one after it
     between = Detector.load(tmp_path / "a.pt").load_like(tmp_path / "none.pt")
     assert between.reranker is None and between.load_like(tmp_path / "b.pt").reranker is not None

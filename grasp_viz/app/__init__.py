@@ -64,9 +64,8 @@ def serve(dataset, checkpoint=None, host: str = "127.0.0.1", port: int = 8080, f
         store = LabelStore(labels or default_labels_dir(dataset), open_cornell(dataset))
         print(f"label corrections go to {store.directory}")
     detector = Detector.load(checkpoint, device, tta, rerank)
-    if predictions is None and detector.ranked_input(full_image):
-        print(f"{detector.meta['path']}: its re-ranker orders each image's 10 best candidates "
-              "(--no-rerank: the paper's order)")
+    if predictions is None and (notice := detector.order_notice(full_image)):
+        print(notice)
     name = "shipped" if checkpoint is None or Path(checkpoint).resolve() == DEFAULT_CHECKPOINT.resolve() \
         else Path(checkpoint).name
     external = None

@@ -1,7 +1,6 @@
 """The panels' behaviour (issue 13), on raw tabs (no browser) unless a layout is checked."""
 
 import io
-import threading
 import time
 import zipfile
 
@@ -271,22 +270,40 @@ def test_a_render_writes_a_control_only_for_a_new_view_value_the_control_lacks()
 
 
 def test_a_selection_made_while_a_frame_is_drawn_waits_for_the_next_frame(labelled):
+    """The frame is the render thread's own, and what it left is read in that thread, before a
+    next frame (which judges the selection, and clears it: no such label) can run."""
+    from grasp_viz.app import App
+
     app, store = labelled
     with raw_tabs(app, 1) as (tab,):
         wait_for(lambda: tab.shown is not None, what="the first frame")
-        header, calls, me = app._header, [], threading.get_ident()
+        header, frame = app._header, {}
 
-        def header_then_select(*args):  # mid-frame, after its labels were read, the event thread
-            if threading.get_ident() == me and not calls:  # selects a label stored since (a handle
-                calls.append(args)                          # edit's copy), once, in this frame only
+        def header_then_select(*args):  # mid-frame, after its labels were read, an event selects
+            if frame.get("drawing") and "selected" not in frame:  # a label stored since (a handle
+                frame["selected"] = True                           # edit's copy), once
                 tab.view.selected = ("gt_pos", "stored-later")
             return header(*args)
 
-        app._header = header_then_select  # the app's own render thread calls it too: it selects nothing
+        def render_then_look(t):  # a frame already under way when this was set selects nothing
+            frame["drawing"] = True
+            try:
+                App.render(app, t)  # the selection and edit panels drew the newer selection: KeyError
+            except Exception as error:
+                frame["error"] = error
+                raise
+            finally:
+                frame["drawing"] = False
+                if frame.get("selected") and "left" not in frame:
+                    frame["left"] = (t.view.selected, dict(t.overlays.sent))
+
+        app._header, app.render = header_then_select, render_then_look
         try:
-            app.render(tab)  # the selection and edit panels drew the newer selection: KeyError 'stored-later'
+            app.mark(tab.id)
+            wait_for(lambda: "left" in frame, what="a frame in which the selection changed")
         finally:
-            del app._header
-        assert calls and tab.view.selected == ("gt_pos", "stored-later")  # kept for the next frame to judge
-        assert not any(name.startswith("/overlay/handles/") for name in tab.overlays.sent)  # none selected in it
-        assert tab.overlays.sent["/overlay/selected"][0] is False
+            del app._header, app.render
+        selected, sent = frame["left"]
+        assert "error" not in frame and selected == ("gt_pos", "stored-later")  # kept for the next frame to judge
+        assert not any(name.startswith("/overlay/handles/") for name in sent)  # none selected in it
+        assert sent["/overlay/selected"][0] is False

@@ -8,6 +8,7 @@ import numpy as np
 
 from apptools import RawTab, browser_page, raw_tabs, running, untrained_detector, wait_for
 
+from grasp_viz.app import App
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.session import Session, open_entries
 from grasp_viz.view import View, handle_points
@@ -272,8 +273,6 @@ def test_a_render_writes_a_control_only_for_a_new_view_value_the_control_lacks()
 def test_a_selection_made_while_a_frame_is_drawn_waits_for_the_next_frame(labelled):
     """The frame is the render thread's own, and what it left is read in that thread, before a
     next frame (which judges the selection, and clears it: no such label) can run."""
-    from grasp_viz.app import App
-
     app, store = labelled
     with raw_tabs(app, 1) as (tab,):
         wait_for(lambda: tab.shown is not None, what="the first frame")

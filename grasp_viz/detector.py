@@ -162,6 +162,8 @@ class Detector:
     # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
     # weights change later needs a new Detector.
     net: torch.nn.Module = field(init=False, repr=False, compare=False)
+    # ``anchor_boxes`` per (H, W, full_image): the same for every image of a size.
+    _anchor_boxes: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self):
         self.net = fused(self.model)
@@ -201,9 +203,15 @@ class Detector:
     def anchor_boxes(self, image_size: tuple[int, int], full_image: bool = False) -> np.ndarray:
         """``(A, 5)`` this model's anchors in the pixels of an ``(H, W)`` image: the geometry
         ``predict`` decodes from, without running the network (for the anchor and matching
-        layers beside another detector's predictions)."""
-        anchors = self.anchors.anchors(self.grid(image_size, full_image)).double().numpy()
-        return warp_grasps(anchors, invert(input_transform(image_size, full_image)))
+        layers beside another detector's predictions). Worked out once per input size and shared
+        by every prediction of that size, read-only."""
+        key = (*image_size, full_image)
+        if key not in self._anchor_boxes:
+            anchors = self.anchors.anchors(self.grid(image_size, full_image)).double().numpy()
+            boxes = warp_grasps(anchors, invert(input_transform(image_size, full_image)))
+            boxes.flags.writeable = False
+            self._anchor_boxes[key] = boxes
+        return self._anchor_boxes[key]
 
     @torch.inference_mode()
     def predict(self, image: np.ndarray, full_image: bool = False) -> Prediction:
@@ -230,12 +238,10 @@ class Detector:
         inside = ((corners >= -0.5) & (corners <= np.array([w, h]) - 0.5)).all(axis=(2, 3))  # (V, A)
         for v in range(1, len(views)):  # into the plain input's pixels
             grasps[v] = warp_grasps(grasps[v], invert(views[v]))
-        back = invert(matrix)
-        anchors = self.anchors.anchors(outputs["grid"]).double().numpy()
         prediction = Prediction(
-            grasps=warp_grasps(grasps[0], back),
+            grasps=warp_grasps(grasps[0], invert(matrix)),
             scores=vote(grasps, scores, inside) if self.tta else scores[0],
-            anchors=warp_grasps(anchors, back),
+            anchors=self.anchor_boxes(image.shape[:2], full_image),
             deltas=outputs["deltas"][0].double().numpy(),
             inside=inside[0],
             grid=outputs["grid"],

@@ -126,11 +126,44 @@ def jaccard(a, b, where: np.ndarray | None = None) -> np.ndarray:
     i, j = np.nonzero(near if where is None else near & where)
     if len(i) == 0:
         return out
-    corners_a, corners_b = grasps_to_corners(a), grasps_to_corners(b)
-    inter = intersection_areas(corners_a[i], corners_b[j])
+    corners = grasps_to_corners(np.concatenate([a[i], b[j]]))  # (2P, 4, 2): the pairs' only
+    inter = intersection_areas(corners[:len(i)], corners[len(i):])
     union = a[i, 2] * a[i, 3] + b[j, 2] * b[j, 3] - inter
     out[i, j] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
     return np.clip(out, 0.0, 1.0)
+
+
+def jaccard_bound(a, b) -> np.ndarray:
+    """An upper bound of ``jaccard(a, b)`` in a few array operations, without polygons.
+
+    The intersection lies inside ``a`` and inside the slabs that ``b`` spans along ``a``'s two
+    axes ``u`` and ``v``, so its area is at most ``a``'s extent on each axis clipped to ``b``'s,
+    multiplied; the Jaccard index grows with the intersection, so that area bounds it. Exact
+    where the two are aligned (angles equal or 90 deg apart). Worked example: ``(0, 0, 10, 10,
+    0)`` against itself turned by 45 deg: ``b`` spans 14.1 px on each axis, the bound is the whole
+    square, 1, where the exact Jaccard is 0.71 (the octagon 82.8 over 117.2).
+
+    Args:
+        a: ``(M, 5)`` grasps; b: ``(N, 5)``.
+    Returns:
+        ``(M, N)`` float64 in ``[0, 1]``, at least ``jaccard(a, b)`` (to rounding, 1e-15).
+    """
+    a, b = _as_numpy(a).reshape(-1, 5)[:, None], _as_numpy(b).reshape(-1, 5)[None]  # (M, 1, 5), (1, N, 5)
+    t, turn = np.deg2rad(a[..., 4]), np.deg2rad(b[..., 4] - a[..., 4])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    along_u = dx * np.cos(t) - dy * np.sin(t)  # b's centre on a's axes, u = (cos t, -sin t)
+    along_v = dx * np.sin(t) + dy * np.cos(t)  # v = (sin t, cos t)
+    cos, sin = np.abs(np.cos(turn)), np.abs(np.sin(turn))
+    half_u, half_v = (b[..., 2] * cos + b[..., 3] * sin) / 2, (b[..., 2] * sin + b[..., 3] * cos) / 2
+
+    def overlap(centre, half, size):  # of [centre - half, centre + half] and a's [-size/2, size/2]
+        return np.clip(np.minimum(size / 2, centre + half) - np.maximum(-size / 2, centre - half), 0.0, None)
+
+    area_a, area_b = a[..., 2] * a[..., 3], b[..., 2] * b[..., 3]
+    inter = np.minimum(overlap(along_u, half_u, a[..., 2]) * overlap(along_v, half_v, a[..., 3]),
+                       np.minimum(area_a, area_b))
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
 ON_LINE = 1e-6  # px: an edge this close to a line of the other rectangle runs along it

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grasp_viz.geometry import angle_difference, jaccard
+from grasp_viz.geometry import angle_difference, jaccard, jaccard_bound
 
 JACCARD_THRESHOLD = 0.25
 ANGLE_THRESHOLD = 30.0  # degrees
@@ -49,6 +49,9 @@ def is_correct(preds, gts, jaccard_threshold=JACCARD_THRESHOLD, angle_threshold=
 # misses 10-25 px away, which the benchmark's rule would count as one.
 AGREE_JACCARD = 2 * JACCARD_THRESHOLD
 AGREE_ANGLE = ANGLE_THRESHOLD / 2  # degrees
+# geometry.jaccard_bound can fall a rounding error (1e-15) under the Jaccard index where it is
+# exact, for aligned rectangles: a pair at the threshold is not ruled out by that error.
+BOUND_ROUNDING = 1e-9
 
 
 def agree(a, b, where: np.ndarray | None = None) -> np.ndarray:
@@ -58,7 +61,11 @@ def agree(a, b, where: np.ndarray | None = None) -> np.ndarray:
     a, b = np.asarray(a, float).reshape(-1, 5), np.asarray(b, float).reshape(-1, 5)
     turned = angle_difference(a[:, None, 4], b[None, :, 4]) < AGREE_ANGLE
     turned = turned if where is None else turned & where
-    return jaccard(a, b, where=turned) > AGREE_JACCARD  # polygons only where the angle agrees
+    # Polygons only where the angle agrees and the bound leaves the Jaccard index room to pass:
+    # of the re-ranker's pairs (agree_first) the bound leaves 5.8 an image of the 36 near ones
+    # whose angle agrees (folder 01, the shipped model).
+    possible = turned & (jaccard_bound(a, b) > AGREE_JACCARD - BOUND_ROUNDING)
+    return jaccard(a, b, where=possible) > AGREE_JACCARD
 
 
 def agree_first(grasps, k: int) -> np.ndarray:

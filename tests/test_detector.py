@@ -31,12 +31,15 @@ def test_decode_outputs_of_zero_deltas_are_the_anchors():
 
 def test_predict_maps_the_centre_crop_back_to_image_pixels():
     image = open_cornell(DEMO_ROOT).load_image("pcd0000")
-    p = zero_delta_detector().predict(image)
+    detector = zero_delta_detector()
+    p = detector.predict(image)
     assert p.grasps.shape == (600, 5) and p.scores.shape == (600,) and p.deltas.shape == (600, 5)
     # The centre 320 crop of a 640 x 480 image starts at (160, 80): anchor (16, 16) -> (176, 96).
     expected = AnchorConfig().anchors((10, 10)).double().numpy() + [160, 80, 0, 0, 0]
     np.testing.assert_allclose(p.grasps, expected, atol=1e-4)
     np.testing.assert_allclose(p.anchors, expected, atol=1e-4)
+    # worked out once for the image size: every prediction of it holds the same read-only array
+    assert detector.predict(image).anchors is p.anchors and not p.anchors.flags.writeable
     # A 54 px anchor turned 15/45/75 deg reaches 33.1 / 38.2 px from its centre along x and
     # y, so only cells 1..8 of each axis (centres 48..272) keep all corners inside [-0.5,
     # 319.5]: 8 * 8 cells * 6 angles.
@@ -59,9 +62,12 @@ def test_predict_computes_what_the_trained_model_computes_on_the_normalised_crop
 
 def test_full_image_runs_fully_convolutionally():
     image = open_cornell(DEMO_ROOT).load_image("pcd0000")
-    p = zero_delta_detector().predict(image, full_image=True)
-    assert p.grasps.shape == (15 * 20 * 6, 5)
+    detector = zero_delta_detector()
+    crop = detector.predict(image)  # the same image size, the other input: its own anchors
+    p = detector.predict(image, full_image=True)
+    assert p.grasps.shape == p.anchors.shape == (15 * 20 * 6, 5) and crop.anchors.shape == (600, 5)
     np.testing.assert_allclose(p.grasps, AnchorConfig().anchors((15, 20)).numpy(), atol=1e-4)
+    np.testing.assert_allclose(p.anchors, p.grasps, atol=1e-4)
 
 
 def test_top1_prefers_candidates_inside_the_input():

@@ -10,6 +10,7 @@ from grasp_viz.geometry import (
     grasps_to_corners,
     intersection_areas,
     jaccard,
+    jaccard_bound,
     normalize_angle,
 )
 
@@ -202,6 +203,31 @@ def _cv2_rect(g):
     # OpenCV's RotatedRect angle turns the width edge clockwise on screen; ours is
     # counter-clockwise, so the sign flips at this edge of the code.
     return ((float(g[0]), float(g[1])), (float(g[2]), float(g[3])), float(-g[4]))
+
+
+def test_jaccard_bound_by_hand():
+    square = np.array([[0.0, 0, 10, 10, 0]])
+    # aligned: the bound is the Jaccard index; half a square's overlap is 50 / 150
+    assert jaccard_bound(square, [[5.0, 0, 10, 10, 0]])[0, 0] == pytest.approx(1 / 3)
+    assert jaccard_bound([[0.0, 0, 2, 1, 0]], [[0.0, 0, 2, 1, 90]])[0, 0] == pytest.approx(1 / 3)  # 1 x 1 of 2 + 2 - 1
+    # turned by 45 deg: the turned square spans 14.1 px on each axis, the bound is the whole
+    # square (1) where the exact index is the octagon's 82.8 over 117.2
+    turned, octagon = [[0.0, 0, 10, 10, 45]], 100 * (2 * 2 ** 0.5 - 2)  # 4 corners of 2.07^2 cut off
+    assert jaccard_bound(square, turned)[0, 0] == pytest.approx(1.0)
+    assert jaccard(square, turned)[0, 0] == pytest.approx(octagon / (200 - octagon))
+    assert jaccard_bound(square, [[20.0, 0, 10, 10, 30]]) == 0.0  # apart along u
+    assert jaccard_bound(square, [[0.0, 0, 0, 0, 0]]) == 0.0  # a grasp of no area
+
+
+def test_jaccard_bound_is_above_jaccard_and_exact_where_aligned():
+    a, b = random_grasps(200, seed=21), random_grasps(200, seed=22)
+    b[:, :2] = a[:, :2] + np.random.default_rng(23).normal(0, 15, (200, 2))
+    exact, bound = jaccard(a, b), jaccard_bound(a, b)
+    assert bound.shape == (200, 200) and (bound <= 1).all() and (exact > 0).sum() > 500
+    assert (bound >= exact - 1e-12).all()
+    assert (np.diag(bound) - np.diag(exact)).max() > 0.1  # a bound, not the index: turned pairs differ
+    b[:, 4] = a[:, 4] + 90 * np.random.default_rng(24).integers(-2, 3, 200)  # aligned: 0, +-90, +-180 deg apart
+    np.testing.assert_allclose(np.diag(jaccard_bound(a, b)), np.diag(jaccard(a, b)), atol=1e-9)
 
 
 def test_corners_agree_with_cv2_box_points():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from grasp_viz.geometry import jaccard
+from grasp_viz.geometry import angle_difference, jaccard
 from grasp_viz.metric import (accuracy, agree, agree_first, images_correct, is_correct, overlap, paper_tables,
                               top1_overlaps)
 
@@ -95,3 +95,18 @@ def test_agree_by_hand_and_agree_first_is_agree_on_half_the_pairs():
     for k in (1, 10, 20, 25):
         assert (agree_first(crowd, k) == agree(crowd[:k], crowd)).all()
     assert 0.2 < agree(crowd, crowd).mean() < 0.8  # the crowd is neither all one grasp nor none
+
+
+def test_agree_is_the_rule_worked_out_on_every_pair():
+    # agree works polygons out only where geometry.jaccard_bound leaves room: it must still be
+    # the rule itself, Jaccard > 0.5 and angle < 15 deg, on every pair, also at the threshold
+    rng = np.random.default_rng(1)
+    crowd = np.column_stack([rng.normal(160, 8, 60), rng.normal(160, 8, 60), rng.uniform(20, 60, 60),
+                             rng.uniform(10, 30, 60), rng.normal(0, 12, 60)])
+    rule = (jaccard(crowd, crowd) > 0.5) & (angle_difference(crowd[:, None, 4], crowd[None, :, 4]) < 15)
+    assert (agree(crowd, crowd) == rule).all() and 0.05 < rule.mean() < 0.5
+    # aligned along the opening: 30 x 10 shifted 10 px is 200 / 400 = 0.5 exactly (not over); 9.99 px is
+    # over, by 1e-4: there the bound equals the index and must not rule the pair out
+    base = np.array([100.0, 100, 30, 10, 0])
+    pairs = np.array([base + [10, 0, 0, 0, 0], base + [9.99, 0, 0, 0, 0]])
+    assert agree(base, pairs).tolist() == [[False, True]]

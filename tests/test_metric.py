@@ -106,7 +106,7 @@ def test_agree_is_the_rule_worked_out_on_every_pair():
     rule = (jaccard(crowd, crowd) > 0.5) & (angle_difference(crowd[:, None, 4], crowd[None, :, 4]) < 15)
     assert (agree(crowd, crowd) == rule).all() and 0.05 < rule.mean() < 0.5
     # aligned along the opening: 30 x 10 shifted 10 px is 200 / 400 = 0.5 exactly (not over); 9.99 px is
-    # over, by 1e-4: there the bound equals the index and must not rule the pair out
+    # over, by 4e-4 (200.1 / 399.9): there the bound equals the index and must not rule the pair out
     base = np.array([100.0, 100, 30, 10, 0])
     pairs = np.array([base + [10, 0, 0, 0, 0], base + [9.99, 0, 0, 0, 0]])
     assert agree(base, pairs).tolist() == [[False, True]]

@@ -108,7 +108,9 @@ def warp_grasps(grasps, matrix: np.ndarray) -> np.ndarray:
     """
     grasps = np.asarray(grasps, dtype=np.float64).reshape(-1, 5)
     if np.array_equal(matrix[:, :2], np.eye(2)):  # a translation (the centre crop) moves centres only
-        return np.column_stack([grasps[:, :2] + matrix[:, 2], np.abs(grasps[:, 2:4]), normalize_angle(grasps[:, 4])])
+        moved = np.abs(grasps)
+        moved[:, :2], moved[:, 4] = grasps[:, :2] + matrix[:, 2], normalize_angle(grasps[:, 4])
+        return moved
     moved = grasps_to_corners(grasps) @ matrix[:, :2].T + matrix[:, 2]  # (N, 4, 2)
     return corners_to_grasps(moved)
 

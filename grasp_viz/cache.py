@@ -52,8 +52,9 @@ log = logging.getLogger(__name__)
 
 # Of the file format and of predict's arithmetic; a new one starts a new folder. 2: predict runs
 # the network with its batch norms folded (network.fused), which rounds differently from 1;
-# 3: a file holds the re-ranker's order.
-VERSION = 3
+# 3: a file holds the re-ranker's order; 4: predict decodes in float64 (detector.decode_outputs),
+# which rounds grasps differently from 3's float32.
+VERSION = 4
 
 
 def default_cache_dir() -> Path:

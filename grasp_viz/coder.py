@@ -18,7 +18,7 @@ import math
 
 import torch
 
-from grasp_viz.geometry import normalize_angle
+from grasp_viz.geometry import array_module, normalize_angle
 
 # exp() of a wild tw/th early in training must not overflow: no grasp is over 1000 px, so
 # cap the predicted scale at 1000 / 16 of the anchor (torchvision's detection clamp).
@@ -46,22 +46,24 @@ def encode(anchors: torch.Tensor, grasps: torch.Tensor, k: int) -> torch.Tensor:
     ], -1)
 
 
-def decode(anchors: torch.Tensor, deltas: torch.Tensor, k: int) -> torch.Tensor:
-    """Grasps from offsets: the inverse of ``encode``.
+def decode(anchors, deltas, k: int):
+    """Grasps from offsets: the inverse of ``encode``. Tensors (training: the loss's ignore
+    band) or numpy arrays (``Detector.predict``: float64 on the CPU), as ``deltas`` is.
 
     Args:
-        anchors: ``(..., 5)``.
+        anchors: ``(..., 5)``, of the same kind as ``deltas``.
         deltas: ``(..., 5)`` offsets, e.g. the network's raw regression output.
         k: number of anchor angles.
     Returns:
-        ``(..., 5)`` grasps, theta in ``[-90, 90)``.
+        ``(..., 5)`` grasps, theta in ``[-90, 90)``, a tensor or an array as ``deltas``.
     """
-    xa, ya, wa, ha, ta = anchors.unbind(-1)
-    tx, ty, tw, th, tt = deltas.unbind(-1)
-    return torch.stack([
+    xp = array_module(deltas)
+    xa, ya, wa, ha, ta = (anchors[..., i] for i in range(5))
+    tx, ty, tw, th, tt = (deltas[..., i] for i in range(5))
+    return xp.stack([
         xa + tx * wa,
         ya + ty * ha,
-        wa * torch.exp(tw.clamp(max=MAX_LOG_SCALE)),
-        ha * torch.exp(th.clamp(max=MAX_LOG_SCALE)),
+        wa * xp.exp(xp.clip(tw, None, MAX_LOG_SCALE)),
+        ha * xp.exp(xp.clip(th, None, MAX_LOG_SCALE)),
         normalize_angle(ta + tt * (180.0 / k)),
     ], -1)

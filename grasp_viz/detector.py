@@ -34,7 +34,7 @@ from grasp_viz.anchors import AnchorConfig
 from grasp_viz.augment import OUT_SIZE, center_transform, invert, warp_grasps, warp_image
 from grasp_viz.coder import decode
 from grasp_viz.cornell import check_regular_file
-from grasp_viz.geometry import grasps_to_corners
+from grasp_viz.geometry import half_extents
 from grasp_viz.metric import agree
 from grasp_viz.network import FCGN, fused
 from grasp_viz.paths import MODEL_DIR
@@ -58,15 +58,20 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
-def decode_outputs(outputs: dict, config: AnchorConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Raw network outputs to grasps and scores, in network-input pixels.
+def decode_outputs(outputs: dict, anchors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw network outputs to grasps and scores in network-input pixels, float64 on the CPU:
+    the rest of ``predict`` is array work on a few hundred rows, cheaper in numpy than in torch.
 
+    Args:
+        outputs: the network's, ``deltas (B, A, 5)`` and ``logits (B, A, 2)`` on any device.
+        anchors: ``(A, 5)`` in network-input pixels (``InputFrame.anchors``); k: anchor angles.
     Returns:
-        ``grasps (B, A, 5)`` and ``scores (B, A)`` = softmax P(graspable).
+        ``grasps (B, A, 5)``, ``scores (B, A)`` = softmax P(graspable) (in float32, as the
+        network's outputs are) and the raw ``deltas (B, A, 5)``.
     """
-    anchors = config.anchors(outputs["grid"]).to(outputs["deltas"].device)  # (A, 5)
-    grasps = decode(anchors, outputs["deltas"], config.k)  # (B, A, 5)
-    return grasps, outputs["logits"].softmax(-1)[..., 1]
+    deltas = outputs["deltas"].double().cpu().numpy()
+    scores = outputs["logits"].float().softmax(-1)[..., 1].double().cpu().numpy()
+    return decode(anchors, deltas, k), scores, deltas
 
 
 def input_transform(image_size: tuple[int, int], full_image: bool = False) -> np.ndarray:
@@ -146,6 +151,19 @@ class Prediction:
         return self.grasps[self.order()[0]]
 
 
+@dataclass(frozen=True)
+class InputFrame:
+    """Where the images of one size go in the network (``Detector.frame``): the same for each
+    image of that size, worked out once and read-only."""
+
+    matrix: np.ndarray  # (2, 3) image pixels -> network-input pixels (``input_transform``)
+    inverse: np.ndarray  # (2, 3) network-input pixels -> image pixels
+    size: tuple[int, int]  # (H, W) of the network input
+    grid: tuple[int, int]  # (H, W) cells of the feature map
+    anchors: np.ndarray  # (A, 5) float64, network-input pixels: what ``predict`` decodes from
+    boxes: np.ndarray  # (A, 5) the same anchors in image pixels (``Detector.anchor_boxes``)
+
+
 @dataclass
 class Detector:
     model: FCGN  # the weights, as trained (checkpoints and model hashes are made from it)
@@ -162,8 +180,8 @@ class Detector:
     # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
     # weights change later needs a new Detector.
     net: torch.nn.Module = field(init=False, repr=False, compare=False)
-    # ``anchor_boxes`` per (H, W, full_image): the same for every image of a size.
-    _anchor_boxes: dict = field(init=False, repr=False, compare=False, default_factory=dict)
+    # ``frame`` per (H, W, full_image): the same for every image of a size.
+    _frames: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self):
         self.net = fused(self.model)
@@ -200,27 +218,36 @@ class Detector:
         h, w = image_size if full_image else (OUT_SIZE, OUT_SIZE)
         return math.ceil(h / self.anchors.stride), math.ceil(w / self.anchors.stride)
 
+    def frame(self, image_size: tuple[int, int], full_image: bool = False) -> InputFrame:
+        """How an ``(H, W)`` image goes in the network: worked out once per input size and
+        shared by every prediction of that size, read-only."""
+        key = (*image_size, full_image)
+        if key not in self._frames:
+            matrix = input_transform(image_size, full_image)
+            inverse = invert(matrix)
+            grid = self.grid(image_size, full_image)
+            anchors = self.anchors.anchors(grid).double().numpy()
+            frame = InputFrame(matrix, inverse, tuple(image_size) if full_image else (OUT_SIZE, OUT_SIZE), grid,
+                               anchors, warp_grasps(anchors, inverse))
+            for array in (frame.matrix, frame.inverse, frame.anchors, frame.boxes):
+                array.flags.writeable = False
+            self._frames[key] = frame
+        return self._frames[key]
+
     def anchor_boxes(self, image_size: tuple[int, int], full_image: bool = False) -> np.ndarray:
         """``(A, 5)`` this model's anchors in the pixels of an ``(H, W)`` image: the geometry
         ``predict`` decodes from, without running the network (for the anchor and matching
-        layers beside another detector's predictions). Worked out once per input size and shared
-        by every prediction of that size, read-only."""
-        key = (*image_size, full_image)
-        if key not in self._anchor_boxes:
-            anchors = self.anchors.anchors(self.grid(image_size, full_image)).double().numpy()
-            boxes = warp_grasps(anchors, invert(input_transform(image_size, full_image)))
-            boxes.flags.writeable = False
-            self._anchor_boxes[key] = boxes
-        return self._anchor_boxes[key]
+        layers beside another detector's predictions); read-only."""
+        return self.frame(image_size, full_image).boxes
 
     @torch.inference_mode()
     def predict(self, image: np.ndarray, full_image: bool = False) -> Prediction:
         """All decoded grasps of one ``(H, W, 3)`` uint8 RGB image, in its own pixels."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
-        matrix = input_transform(image.shape[:2], full_image)
-        net_input = image if full_image else warp_image(image, matrix, OUT_SIZE)
-        h, w = net_input.shape[:2]
+        frame = self.frame(image.shape[:2], full_image)
+        net_input = image if full_image else warp_image(image, frame.matrix, OUT_SIZE)
+        h, w = frame.size
         views = tta_views((h, w)) if self.tta else [np.eye(2, 3)]  # the identity alone: no 8 maps to build
         # The views move pixel centres onto pixel centres: nearest-neighbour resampling is exact.
         # The first is the identity: the plain input, not resampled (nor copied, alone).
@@ -230,21 +257,25 @@ class Detector:
         # (V, 3, H, W) uint8, the bytes as they are: the fused copy's first convolution converts
         # and normalises them (network.PixelConv), in the weights' layout and on their device.
         outputs = self.net(torch.from_numpy(pixels).movedim(-1, -3))
-        outputs = {key: value.float().cpu() if torch.is_tensor(value) else value for key, value in outputs.items()}
-        grasps, scores = decode_outputs(outputs, self.anchors)
-        grasps, scores = grasps.double().numpy(), scores.double().numpy()  # (V, A, 5), (V, A)
-        corners = grasps_to_corners(grasps.reshape(-1, 5)).reshape(len(views), -1, 4, 2)
-        # Corners may touch the border of the input's pixel area, [-0.5, size - 0.5].
-        inside = ((corners >= -0.5) & (corners <= np.array([w, h]) - 0.5)).all(axis=(2, 3))  # (V, A)
-        for v in range(1, len(views)):  # into the plain input's pixels
-            grasps[v] = warp_grasps(grasps[v], invert(views[v]))
+        if outputs["grid"] != frame.grid:
+            raise RuntimeError(f"the network gave a {outputs['grid']} grid for a {h} x {w} input, not {frame.grid}")
+        # A broken model's inf or NaN outputs go through as inf or NaN, as they would in torch,
+        # without numpy's warnings: the callers judge them (``grasp-viz predict`` writes no JSON).
+        with np.errstate(invalid="ignore", over="ignore"):
+            grasps, scores, deltas = decode_outputs(outputs, frame.anchors, self.anchors.k)  # (V, A, 5), (V, A)
+            # All four corners in the input's pixel area; they may touch its border, [-0.5, size - 0.5].
+            reach = half_extents(grasps)  # (V, A, 2)
+            inside = ((grasps[..., :2] - reach >= -0.5) & (grasps[..., :2] + reach <= np.array([w, h]) - 0.5)).all(-1)
+            for v in range(1, len(views)):  # into the plain input's pixels
+                grasps[v] = warp_grasps(grasps[v], invert(views[v]))
+            in_image = warp_grasps(grasps[0], frame.inverse)
         prediction = Prediction(
-            grasps=warp_grasps(grasps[0], invert(matrix)),
+            grasps=in_image,
             scores=vote(grasps, scores, inside) if self.tta else scores[0],
-            anchors=self.anchor_boxes(image.shape[:2], full_image),
-            deltas=outputs["deltas"][0].double().numpy(),
+            anchors=frame.boxes,
+            deltas=deltas[0],
             inside=inside[0],
-            grid=outputs["grid"],
+            grid=frame.grid,
         )
         if self.ranked_input(full_image):
             prediction = replace(prediction, ranked=rerank(prediction, image.shape[:2], self.reranker))

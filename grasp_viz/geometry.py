@@ -32,7 +32,7 @@ import torch
 ANGLE_RANGE = (-90.0, 90.0)  # half-open: [-90, 90)
 
 
-def _xp(a):
+def array_module(a):
     """The array namespace of ``a``: torch for tensors, numpy otherwise."""
     return torch if isinstance(a, torch.Tensor) else np
 
@@ -55,7 +55,7 @@ def grasps_to_corners(grasps):
     Returns:
         ``(..., 4, 2)`` corners ``[p0, p1, p2, p3]``, p0->p1 the opening edge.
     """
-    xp = _xp(grasps)
+    xp = array_module(grasps)
     x, y, w, h, theta = (grasps[..., i] for i in range(5))
     t = xp.deg2rad(theta)
     c, s = xp.cos(t), xp.sin(t)
@@ -65,6 +65,23 @@ def grasps_to_corners(grasps):
     xs = xp.stack([x0, x0 + ux, x0 + ux + vx, x0 + vx], -1)
     ys = xp.stack([y0, y0 + uy, y0 + uy + vy, y0 + vy], -1)
     return xp.stack([xs, ys], -1)
+
+
+def half_extents(grasps):
+    """Half the width and height of each grasp's axis-aligned bounding box: its corners
+    (``grasps_to_corners``) span ``x +- ex`` and ``y +- ey``, without working them out.
+    Worked example: ``(0, 0, 10, 4, 90)`` opens along y, so ``(ex, ey) = (2, 5)``.
+
+    Args:
+        grasps: ``(..., 5)``.
+    Returns:
+        ``(..., 2)`` ``(ex, ey)``.
+    """
+    xp = array_module(grasps)
+    t = xp.deg2rad(grasps[..., 4])
+    c, s = xp.abs(xp.cos(t)), xp.abs(xp.sin(t))
+    w, h = xp.abs(grasps[..., 2]), xp.abs(grasps[..., 3])
+    return xp.stack([w * c + h * s, w * s + h * c], -1) / 2
 
 
 def corners_to_grasps(corners):
@@ -86,7 +103,7 @@ def corners_to_grasps(corners):
     Returns:
         ``(..., 5)`` grasps with ``theta`` in ``[-90, 90)``.
     """
-    xp = _xp(corners)
+    xp = array_module(corners)
     p0, p1, p2, p3 = (corners[..., i, :] for i in range(4))
     centre = corners.mean(-2)
     opening = (p1 - p0 + p2 - p3) / 2

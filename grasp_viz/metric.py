@@ -62,18 +62,18 @@ def agree(a, b, where: np.ndarray | None = None) -> np.ndarray:
     turned = angle_difference(a[:, None, 4], b[None, :, 4]) < AGREE_ANGLE
     turned = turned if where is None else turned & where
     # Polygons only where the angle agrees and the bound leaves the Jaccard index room to pass:
-    # of the re-ranker's pairs (agree_first) the bound leaves 5.8 an image of the 36 near ones
-    # whose angle agrees (folder 01, the shipped model).
+    # the bound is one pass of array operations over all pairs, the polygons many
+    # (geometry.intersection_areas), and most pairs whose angle agrees are apart by more than it.
     possible = turned & (jaccard_bound(a, b) > AGREE_JACCARD - BOUND_ROUNDING)
     return jaccard(a, b, where=possible) > AGREE_JACCARD
 
 
 def agree_first(grasps, k: int) -> np.ndarray:
-    """``(k, N)`` bool: ``agree(grasps[:k], grasps)`` for ``(N, 5)`` grasps, in about half the
-    polygon work (the re-ranker's 10 of 20 best candidates, 40 folder-01 images: 37 pairs an image
-    instead of 66). The rule is symmetric and a grasp is the same as itself, so only the pairs
-    ``i < j`` are worked out: the ``k x k`` block is mirrored and its diagonal is True (also for
-    a grasp of zero area, which ``agree`` would call no grasp)."""
+    """``(k, N)`` bool: ``agree(grasps[:k], grasps)`` for ``(N, 5)`` grasps, with less polygon
+    work (the re-ranker's 10 of 20 best candidates: 145 pairs instead of 200, the ``k x k``
+    block's 45 above its diagonal and the 100 beyond it). The rule is symmetric and a grasp is the
+    same as itself, so only the pairs ``i < j`` are worked out: the ``k x k`` block is mirrored and
+    its diagonal is True (also for a grasp of zero area, which ``agree`` would call no grasp)."""
     grasps = np.asarray(grasps, float).reshape(-1, 5)
     k = min(k, len(grasps))
     out = agree(grasps[:k], grasps, where=np.arange(len(grasps))[None, :] > np.arange(k)[:, None])

@@ -259,9 +259,11 @@ def test_resume_needs_the_optimiser_and_step_and_init_the_same_model(checkpoint,
 
 
 def test_predict_never_writes_invalid_json(tmp_path, capsys):
-    # Finite but huge weights: offsets of 1e37 anchor sizes put every grasp centre at inf.
+    # Finite but huge weights: every feature at ReLU6's 6, the regression head's sums of 1e37 of
+    # them overflow float32 to inf (predict decodes in float64, where a 1e37 bias would not).
     model = FCGN("mobilenet_v2")
-    torch.nn.init.constant_(model.reg_head.bias, 1e37)
+    torch.nn.init.constant_(model.backbone.features[-1][1].bias, 6.0)
+    torch.nn.init.constant_(model.reg_head.weight, 1e37)
     path = tmp_path / "huge.pt"
     torch.save(checkpoint_dict(model, AnchorConfig()), path)
     output = tmp_path / "pred.json"

@@ -1,3 +1,4 @@
+import math
 import re
 
 import numpy as np
@@ -23,10 +24,27 @@ def zero_delta_detector(seed=0):
 
 def test_decode_outputs_of_zero_deltas_are_the_anchors():
     config = AnchorConfig()
+    anchors = config.anchors((10, 10)).double().numpy()
     outputs = {"deltas": torch.zeros(2, 600, 5), "logits": torch.zeros(2, 600, 2), "grid": (10, 10)}
-    grasps, scores = decode_outputs(outputs, config)
-    assert torch.allclose(grasps[1], config.anchors((10, 10)))
-    assert torch.allclose(scores, torch.full((2, 600), 0.5))
+    grasps, scores, deltas = decode_outputs(outputs, anchors, config.k)
+    assert grasps.dtype == scores.dtype == np.float64 and (deltas == 0).all()
+    np.testing.assert_array_equal(grasps[1], anchors)
+    np.testing.assert_array_equal(scores, np.full((2, 600), 0.5))
+    # one offset worked by hand: tx = 0.5 of the 54 px anchor, tw = log 2, t_theta = 1 bin (30 deg)
+    outputs["deltas"][0, 0] = torch.tensor([0.5, 0.0, math.log(2), 0.0, 1.0])
+    outputs["logits"][0, 0] = torch.tensor([0.0, math.log(3)])  # P(graspable) = 3 / (1 + 3)
+    grasps, scores, _ = decode_outputs(outputs, anchors, config.k)
+    # the first anchor, (16, 16, 54, 54, 75): 75 + 30 = 105 deg is -75 (mod 180)
+    np.testing.assert_allclose(grasps[0, 0], [43, 16, 108, 54, -75], atol=1e-9)
+    assert scores[0, 0] == pytest.approx(0.75, abs=1e-6)
+
+
+def test_anchors_of_another_stride_than_the_network_are_refused():
+    # a checkpoint's anchors on a 16 px grid would be 20 x 20 cells where the network gives 10 x 10
+    model = FCGN("mobilenet_v2")
+    detector = Detector(model, AnchorConfig(stride=16), {})
+    with pytest.raises(RuntimeError, match=re.escape("the network gave a (10, 10) grid for a 320 x 320 input, not (20, 20)")):
+        detector.predict(np.zeros((480, 640, 3), np.uint8))
 
 
 def test_predict_maps_the_centre_crop_back_to_image_pixels():

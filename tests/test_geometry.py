@@ -8,6 +8,7 @@ from grasp_viz.geometry import (
     angle_difference,
     corners_to_grasps,
     grasps_to_corners,
+    half_extents,
     intersection_areas,
     jaccard,
     jaccard_bound,
@@ -311,3 +312,17 @@ def test_grasp_from_opening_by_hand():
     p0, p1 = grasps_to_corners(g)[:2]
     assert (p1 - p0).tolist() == pytest.approx([30, -30])  # p0 -> p1 is the opening, as dragged
     assert grasp_from_opening((0, 0), (-10, 0), 5)[4] == pytest.approx(0)  # 180 deg is 0
+
+
+def test_half_extents_by_hand_and_as_the_corners_span():
+    assert half_extents(np.array([0.0, 0, 10, 4, 90])).tolist() == pytest.approx([2, 5])
+    assert half_extents(np.array([0.0, 0, 10, 4, 0])).tolist() == pytest.approx([5, 2])
+    # a 2 x 2 square turned by 45 deg spans its diagonal, 2 sqrt 2, on both axes
+    assert half_extents(np.array([3.0, 1, 2, 2, 45])).tolist() == pytest.approx([2 ** 0.5] * 2)
+    rng = np.random.default_rng(0)
+    grasps = np.column_stack([rng.normal(0, 50, (200, 2)), rng.uniform(-40, 60, (200, 2)), rng.uniform(-90, 90, 200)])
+    corners = grasps_to_corners(grasps)  # (200, 4, 2)
+    reach = half_extents(grasps)
+    np.testing.assert_allclose(grasps[:, :2] - reach, corners.min(axis=1), atol=1e-9)
+    np.testing.assert_allclose(grasps[:, :2] + reach, corners.max(axis=1), atol=1e-9)
+    assert torch.allclose(half_extents(torch.from_numpy(grasps)), torch.from_numpy(reach))

@@ -199,6 +199,9 @@ class Detector:
             model = FCGN(checkpoint["model"]["backbone"], k=anchors.k)
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} is not a grasp-viz checkpoint: bad model or anchors ({error})") from error
+        if anchors.stride != model.stride:  # the anchors' cells would not be the feature map's
+            raise ValueError(f"{path} is not a grasp-viz checkpoint: its anchors' stride is {anchors.stride} px, "
+                             f"its network's {model.stride}")
         load_weights(model, checkpoint, path)
         # channels_last: oneDNN's depthwise convolutions run faster in it (bench figure 1b)
         model.to(resolve_device(device), memory_format=torch.channels_last).eval()

@@ -39,10 +39,15 @@ def test_decode_outputs_of_zero_deltas_are_the_anchors():
     assert scores[0, 0] == pytest.approx(0.75, abs=1e-6)
 
 
-def test_anchors_of_another_stride_than_the_network_are_refused():
+def test_anchors_of_another_stride_than_the_network_are_refused(tmp_path):
     # a checkpoint's anchors on a 16 px grid would be 20 x 20 cells where the network gives 10 x 10
     model = FCGN("mobilenet_v2")
-    detector = Detector(model, AnchorConfig(stride=16), {})
+    path = tmp_path / "stride16.pt"
+    torch.save(checkpoint_dict(model, AnchorConfig(stride=16)), path)
+    with pytest.raises(ValueError, match=re.escape(f"{path} is not a grasp-viz checkpoint: its anchors' stride is 16 px, "
+                                                   "its network's 32")):
+        Detector.load(path)
+    detector = Detector(model, AnchorConfig(stride=16), {})  # made in code, not loaded: refused at predict
     with pytest.raises(RuntimeError, match=re.escape("the network gave a (10, 10) grid for a 320 x 320 input, not (20, 20)")):
         detector.predict(np.zeros((480, 640, 3), np.uint8))
 

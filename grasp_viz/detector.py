@@ -184,6 +184,8 @@ class Detector:
     _frames: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self):
+        if self.anchors.stride != self.model.stride:  # the anchors' cells would not be the feature map's
+            raise ValueError(f"the anchors' stride is {self.anchors.stride} px, the network's {self.model.stride}")
         self.net = fused(self.model)
 
     @classmethod
@@ -199,16 +201,16 @@ class Detector:
             model = FCGN(checkpoint["model"]["backbone"], k=anchors.k)
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} is not a grasp-viz checkpoint: bad model or anchors ({error})") from error
-        if anchors.stride != model.stride:  # the anchors' cells would not be the feature map's
-            raise ValueError(f"{path} is not a grasp-viz checkpoint: its anchors' stride is {anchors.stride} px, "
-                             f"its network's {model.stride}")
         load_weights(model, checkpoint, path)
         # channels_last: oneDNN's depthwise convolutions run faster in it (bench figure 1b)
         model.to(resolve_device(device), memory_format=torch.channels_last).eval()
         meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer", "reranker")}
         meta["path"] = str(path)
         reranker = Reranker.from_json(checkpoint["reranker"], path) if rerank and "reranker" in checkpoint else None
-        return cls(model, anchors, meta, tta, reranker, rerank)
+        try:
+            return cls(model, anchors, meta, tta, reranker, rerank)
+        except ValueError as error:  # the model and its anchors do not fit together (__post_init__)
+            raise ValueError(f"{path} is not a grasp-viz checkpoint: {error}") from error
 
     def load_like(self, path: str | Path) -> "Detector":
         """Another checkpoint as this one was loaded: on its device, with its test-time
@@ -260,8 +262,6 @@ class Detector:
         # (V, 3, H, W) uint8, the bytes as they are: the fused copy's first convolution converts
         # and normalises them (network.PixelConv), in the weights' layout and on their device.
         outputs = self.net(torch.from_numpy(pixels).movedim(-1, -3))
-        if outputs["grid"] != frame.grid:
-            raise RuntimeError(f"the network gave a {outputs['grid']} grid for a {h} x {w} input, not {frame.grid}")
         # A broken model's inf or NaN outputs go through as inf or NaN, as they would in torch,
         # without numpy's warnings: the callers judge them (``grasp-viz predict`` writes no JSON).
         with np.errstate(invalid="ignore", over="ignore"):

@@ -63,7 +63,7 @@ def agree(a, b, where: np.ndarray | None = None) -> np.ndarray:
     turned = turned if where is None else turned & where
     # Polygons only where the angle agrees and the bound leaves the Jaccard index room to pass:
     # the bound is one pass of array operations over all pairs, the polygons many
-    # (geometry.intersection_areas), and most pairs whose angle agrees are apart by more than it.
+    # (geometry.intersection_areas), and the bound rules out most of the pairs whose angle agrees.
     possible = turned & (jaccard_bound(a, b) > AGREE_JACCARD - BOUND_ROUNDING)
     return jaccard(a, b, where=possible) > AGREE_JACCARD
 

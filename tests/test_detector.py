@@ -44,12 +44,11 @@ def test_anchors_of_another_stride_than_the_network_are_refused(tmp_path):
     model = FCGN("mobilenet_v2")
     path = tmp_path / "stride16.pt"
     torch.save(checkpoint_dict(model, AnchorConfig(stride=16)), path)
-    with pytest.raises(ValueError, match=re.escape(f"{path} is not a grasp-viz checkpoint: its anchors' stride is 16 px, "
-                                                   "its network's 32")):
+    with pytest.raises(ValueError, match=re.escape(f"{path} is not a grasp-viz checkpoint: the anchors' stride is "
+                                                   "16 px, the network's 32")):
         Detector.load(path)
-    detector = Detector(model, AnchorConfig(stride=16), {})  # made in code, not loaded: refused at predict
-    with pytest.raises(RuntimeError, match=re.escape("the network gave a (10, 10) grid for a 320 x 320 input, not (20, 20)")):
-        detector.predict(np.zeros((480, 640, 3), np.uint8))
+    with pytest.raises(ValueError, match=re.escape("the anchors' stride is 16 px, the network's 32")):
+        Detector(model, AnchorConfig(stride=16), {})  # made in code, not loaded
 
 
 def test_predict_maps_the_centre_crop_back_to_image_pixels():
@@ -258,6 +257,8 @@ def test_vote_rewards_the_grasp_every_view_finds():
 class BrightCells(torch.nn.Module):
     """A stand-in network: every anchor's P(graspable) is its cell's mean brightness; no offsets.
     Like the inference copy that predict runs, it takes uint8 pixels."""
+
+    stride = 32  # as FCGN's: 32 px cells
 
     def __init__(self, k=6):
         super().__init__()

@@ -2,7 +2,8 @@
 
 Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both alike:
 
-1. end-to-end ``Detector.predict`` (crop, network, decode, map back) vs the backbone it runs;
+1. end-to-end ``Detector.predict`` (crop, network, decode, map back) vs the backbone it runs
+   (``FIGURE_1_PAIRS`` times the pairs);
    1a. that backbone (batch norm folded) vs the trained one; 1b. predict in channels-last vs
    contiguous memory; 1c. with test-time augmentation vs without; 1d. the two sibling heads
    as predict runs them (one matrix product, ``network.conv3x3_matrix``) vs two convolutions;
@@ -45,6 +46,11 @@ from grasp_viz.metric import paper_tables, top1_overlaps
 from grasp_viz.network import FCGN
 
 
+# Figure 1 is issue 12's target (at most 1.15): a ratio of two medians of ~20 ms on a shared
+# machine whose timings swing from call to call, so it gets this many times the pairs of the others.
+FIGURE_1_PAIRS = 5
+
+
 def interleaved(a, b, repeats: int) -> tuple[float, float]:
     """Median seconds of ``a()`` and of ``b()``, timed alternately after one warm-up each."""
     a(), b()
@@ -74,9 +80,10 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     crop = center_crop(image, items[0].grasps, items[0].scale, OUT_SIZE)[0]
     pixels = torch.from_numpy(crop[None]).movedim(-1, -3)
     x = ((to_tensor(crop)[None] - detector.model.mean) / detector.model.std).contiguous(memory_format=torch.channels_last)
+    pairs = FIGURE_1_PAIRS * repeats
     with torch.inference_mode():
-        ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.net.backbone(pixels), repeats)
-    rows.append(line("1. predict vs backbone (1 image)", "predict", ta, "backbone", tb))
+        ta, tb = interleaved(lambda: detector.predict(image), lambda: detector.net.backbone(pixels), pairs)
+    rows.append(line("1. predict vs backbone (1 image)", "predict", ta, "backbone", tb) + f"   ({pairs} pairs)")
     # 1a. the backbone predict runs (batch norms and normalisation folded, network.fused) vs the
     # trained one on the normalised input
     with torch.inference_mode():

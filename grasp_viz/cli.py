@@ -397,7 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="speed figures: medians and ratios measured side by side")
     p.add_argument("--dataset", type=Path, default=DEMO_ROOT, help="Cornell root (default: the demo set)")
     p.add_argument("--checkpoint", type=Path, help="default: the shipped model in model/")
-    p.add_argument("--repeats", type=int, default=20, help="timed runs per measurement")
+    p.add_argument("--repeats", type=int, default=20,
+                   help="timed runs per measurement (figure 1, predict vs backbone: five times as many)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--retrain", action="store_true", help="also time a fine-tuning epoch and the default retrain")
     p.add_argument("--browser", action="store_true",

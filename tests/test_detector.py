@@ -25,7 +25,7 @@ def zero_delta_detector(seed=0):
 def test_decode_outputs_of_zero_deltas_are_the_anchors():
     config = AnchorConfig()
     anchors = config.anchors((10, 10)).double().numpy()
-    outputs = {"deltas": torch.zeros(2, 600, 5), "logits": torch.zeros(2, 600, 2), "grid": (10, 10)}
+    outputs = {"deltas": torch.zeros(2, 600, 5), "logits": torch.zeros(2, 600, 2)}  # what decode_outputs reads
     grasps, scores, deltas = decode_outputs(outputs, anchors, config.k)
     assert grasps.dtype == scores.dtype == np.float64 and (deltas == 0).all()
     np.testing.assert_array_equal(grasps[1], anchors)

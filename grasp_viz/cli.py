@@ -273,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--momentum", type=float)
         p.add_argument("--weight-decay", type=float)
         p.add_argument("--val-fraction", type=float, help="share of the training images held out for validation")
+        p.add_argument("--subsample", type=int, metavar="K", help="train on 1/K of the training images of --dataset "
+                       "(a learning curve; the crops, --extra, validation and test unchanged)")
         p.add_argument("--eval-every", type=int, help="iterations between validations")
         p.add_argument("--anchor-size", type=float)
         p.add_argument("--k", type=int, help="anchor angles per cell")

@@ -63,6 +63,10 @@ class TrainConfig:
     init: Path | None = None  # start from this checkpoint's weights (fine-tuning), not ImageNet
     log: Path | None = None  # append one JSON line per iteration (step, losses): live progress
     val_fraction: float = 0.1  # of the training images, for model selection
+    # Train on 1 / subsample of the training images of ``dataset`` (the crops and extra roots
+    # stay whole): a learning curve, what more labelled images would buy. The part kept is made
+    # as the folds are (object-wise keeps objects whole); test and validation do not change.
+    subsample: int = 1
     backbone: str = "mobilenet_v2"
     pretrained: Path | None = Path(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS else None
     anchor_size: float = 54.0  # the paper's 54 x 54
@@ -144,6 +148,10 @@ def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], l
     rest = [i for i in ids if i not in set(test)]
     val = make(rest, max(2, round(1 / cfg.val_fraction)), cfg.seed)[0] if cfg.val_fraction > 0 else []
     train = [i for i in rest if i not in set(val)]
+    if cfg.subsample < 1:
+        raise ValueError(f"subsample must be 1 or more, not {cfg.subsample}")
+    if cfg.subsample > 1:
+        train = make(train, cfg.subsample, cfg.seed)[0]
     return train, val, test
 
 

@@ -33,6 +33,21 @@ def test_split_ids_partition_with_the_test_fold_left_out(split):
         assert not parts[0] & parts[1] and not parts[0] & parts[2] and not parts[1] & parts[2]
 
 
+@pytest.mark.parametrize("split", ["image", "object"])
+def test_subsample_keeps_a_part_of_the_training_images_and_the_same_test_and_validation(split):
+    cfg = TrainConfig(split=split, fold=2, val_fraction=0.2)
+    train_ids, val_ids, test_ids = split_ids(cfg, IDS)
+    half, half_val, half_test = split_ids(replace(cfg, subsample=2), IDS)
+    assert (half_val, half_test) == (val_ids, test_ids)
+    assert set(half) < set(train_ids) and abs(len(half) - len(train_ids) / 2) <= 2
+    if split == "image":  # fold 0 of 2 of the training images, as the folds are made
+        assert half == image_folds(train_ids, 2, 0)[0]
+    else:  # no object split between the part kept and the part left out
+        assert not {OBJECTS[i] for i in half} & {OBJECTS[i] for i in set(train_ids) - set(half)}
+    with pytest.raises(ValueError, match="subsample must be 1 or more, not 0"):
+        split_ids(replace(cfg, subsample=0), IDS)
+
+
 def test_split_ids_without_a_fold_trains_on_all_but_validation():
     train_ids, val_ids, test_ids = split_ids(TrainConfig(val_fraction=0.1), IDS)
     assert test_ids == [] and len(val_ids) == 3 and len(train_ids) == 27

@@ -151,7 +151,11 @@ def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], l
     if cfg.subsample < 1:
         raise ValueError(f"subsample must be 1 or more, not {cfg.subsample}")
     if cfg.subsample > 1:
-        train = make(train, cfg.subsample, cfg.seed)[0]
+        try:
+            train = make(train, cfg.subsample, cfg.seed)[0]
+        except ValueError as error:  # more parts than training images (or objects)
+            raise ValueError(f"subsample {cfg.subsample}: the {len(train)} training images cannot be cut "
+                             f"into that many parts ({error})") from error
     return train, val, test
 
 

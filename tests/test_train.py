@@ -46,6 +46,8 @@ def test_subsample_keeps_a_part_of_the_training_images_and_the_same_test_and_val
         assert not {OBJECTS[i] for i in half} & {OBJECTS[i] for i in set(train_ids) - set(half)}
     with pytest.raises(ValueError, match="subsample must be 1 or more, not 0"):
         split_ids(replace(cfg, subsample=0), IDS)
+    with pytest.raises(ValueError, match=f"subsample 100: the {len(train_ids)} training images cannot be cut"):
+        split_ids(replace(cfg, subsample=100), IDS)
 
 
 def test_split_ids_without_a_fold_trains_on_all_but_validation():

@@ -131,7 +131,8 @@ def config_dict(cfg: TrainConfig) -> dict:
 
 def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], list[str]]:
     """``(train, val, test)``: the test fold (if any), then a validation part of the rest,
-    made the same way as the folds (object-wise keeps objects whole)."""
+    made the same way as the folds (object-wise keeps objects whole); with ``subsample`` K, the
+    training images are then cut the same way into K parts and the first kept."""
     if cfg.split not in ("image", "object"):
         raise ValueError(f"split must be 'image' or 'object', not {cfg.split!r}")
     if cfg.split == "object":

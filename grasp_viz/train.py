@@ -135,6 +135,8 @@ def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], l
     training images are then cut the same way into K parts and the first kept."""
     if cfg.split not in ("image", "object"):
         raise ValueError(f"split must be 'image' or 'object', not {cfg.split!r}")
+    if cfg.subsample < 1:
+        raise ValueError(f"subsample must be 1 or more, not {cfg.subsample}")
     if cfg.split == "object":
         object_of = read_object_map(cfg.objects or find_object_map(cfg.dataset))
         make = lambda ids, k, seed: object_folds(ids, object_of, k, seed)  # noqa: E731
@@ -149,8 +151,6 @@ def split_ids(cfg: TrainConfig, ids: list[str]) -> tuple[list[str], list[str], l
     rest = [i for i in ids if i not in set(test)]
     val = make(rest, max(2, round(1 / cfg.val_fraction)), cfg.seed)[0] if cfg.val_fraction > 0 else []
     train = [i for i in rest if i not in set(val)]
-    if cfg.subsample < 1:
-        raise ValueError(f"subsample must be 1 or more, not {cfg.subsample}")
     if cfg.subsample > 1:
         try:
             train = make(train, cfg.subsample, cfg.seed)[0]

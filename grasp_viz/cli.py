@@ -325,8 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "images fixed and broken, sign test")
     p.add_argument("runs", nargs="+", metavar="RUN", help="cv output folders (or their summary.json) in pairs: "
                    "A B [A B ...], e.g. baseline and lever for each training seed; the pairs are also pooled")
-    p.add_argument("--checkpoint", choices=("last", "kept", "ema"), default="last",
-                   help="which scoring to pair: the last step (default), the one kept by validation, the EMA")
+    p.add_argument("--checkpoint", choices=("last", "kept", "plain", "ema"), default="last",
+                   help="which scoring to pair: the last step (default), the one kept by validation, the last step "
+                   "in the paper's order (without its re-ranker), the EMA")
     p.add_argument("--part", choices=("test", "validation"), default="test",
                    help="which images: the test folds (default), or the folds' validation parts, where a rule "
                    "written before the runs may choose between them (the test folds never should)")

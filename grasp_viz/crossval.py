@@ -43,7 +43,9 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
     Each fold is scored twice: with the checkpoint kept by validation (``best.pt``, the
     summary's top level) and with the last step's weights (``summary["last_step"]``), so the
     effect of model selection on a small validation part is measured, not assumed; with
-    ``cfg.ema``, a third time with the averaged weights (``summary["ema"]``). A long
+    ``cfg.ema``, a third time with the averaged weights (``summary["ema"]``); and where the last
+    step holds a re-ranker (every run fits one, ``train.add_rerankers``), once more without it,
+    in the paper's order (``summary["plain"]``). A long
     cross-validation may span days: call it again with the same settings and each fold that
     finished is scored without training, a cut one resumes (``train_or_resume``); the summary is
     rewritten after every fold. It keeps the folds an earlier call scored into ``cfg.out`` and
@@ -80,20 +82,25 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
         train_ids, val_ids, test_ids = split_ids(fold_cfg, data.ids)
         test_items = cornell_items(data, test_ids)
         paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
-        detectors = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
+        loaded = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
+        detectors = {name: loaded[path] for name, path in paths.items()}
+        if detectors["last"].reranker is not None:  # the last step in the paper's order too: the
+            # network's own ranking, which the re-ranker (rerank.py, not the paper's) changes
+            detectors["plain"] = Detector.load(paths["last"], rerank=False)
         # where the fold trained (train.machine): a rerun repeats bit for bit only on the same machine
-        machine = detectors[paths["last"]].meta.get("machine")
-        entry = {name: {**evaluate_items(detectors[path], test_items).to_json(), "fold": fold, "machine": machine}
-                 for name, path in paths.items()}
-        if val_ids:  # the last step and the EMA on the validation part, per image: what a rule that
-            # chooses between two runs reads (cv-compare --part validation), as the test folds may not
+        machine = detectors["last"].meta.get("machine")
+        entry = {name: {**evaluate_items(detector, test_items).to_json(), "fold": fold, "machine": machine}
+                 for name, detector in detectors.items()}
+        if val_ids:  # the last step, plain and the EMA on the validation part, per image: what a rule
+            # that chooses between two runs reads (cv-compare --part validation), as the test folds may not
             val_items = cornell_items(data, val_ids)
             for name in entry.keys() - {"kept"}:  # the kept checkpoint was chosen on this part
-                entry[name]["validation"] = evaluate_items(detectors[paths[name]], val_items).to_json()
-        entry["fit"] = evaluate_items(detectors[paths["last"]], cornell_items(data, train_ids)).accuracy
+                entry[name]["validation"] = evaluate_items(detectors[name], val_items).to_json()
+        entry["fit"] = evaluate_items(detectors["last"], cornell_items(data, train_ids)).accuracy
         scored[fold] = entry
         print(f"fold {fold}: {len(test_items)} test images, top-1 {100 * entry['kept']['accuracy']:.1f} % "
               f"(last step: {100 * entry['last']['accuracy']:.1f} %"
+              + (f", in the paper's order: {100 * entry['plain']['accuracy']:.1f} %" if "plain" in entry else "")
               + (f", EMA: {100 * entry['ema']['accuracy']:.1f} %" if "ema" in entry else "")
               + f"; last step on its {len(train_ids)} training images: {100 * entry['fit']:.1f} %)", flush=True)
         summary = _summary(cfg.split, scored)
@@ -135,7 +142,7 @@ def _earlier_folds(cfg: TrainConfig, folds: list[int], init_folds: Path | None =
     if not {"folds", "fit"} <= old["last_step"].keys():
         raise ValueError(f"{path}: written by an earlier grasp-viz (no per-fold fit): run all folds to rewrite it")
     fits = dict(zip(old["last_step"]["folds"], old["last_step"]["fit"]["per_fold"]))
-    parts = {"kept": old, "last": old["last_step"]} | ({"ema": old["ema"]} if "ema" in old else {})
+    parts = {"kept": old, "last": old["last_step"]} | {name: old[name] for name in ("ema", "plain") if name in old}
     earlier = {}
     for fold in sorted(fits.keys() - set(folds)):
         if saved_run(_fold_cfg(cfg, fold, init_folds)) is None:
@@ -153,8 +160,9 @@ def _summary(split: str, scored: dict[int, dict]) -> dict:
     summary = {"split": split, **_summarise([e["kept"] for e in entries]),
                "last_step": {**_summarise([e["last"] for e in entries]),
                              "fit": {"per_fold": fit, "mean": float(np.mean(fit)), "std": float(np.std(fit))}}}
-    if all("ema" in e for e in entries):
-        summary["ema"] = _summarise([e["ema"] for e in entries])
+    for name in ("ema", "plain"):  # where every fold has it (an older summary's folds may not)
+        if all(name in e for e in entries):
+            summary[name] = _summarise([e[name] for e in entries])
     return summary
 
 
@@ -174,7 +182,9 @@ def report(summary: dict) -> str:
 
     lines = [f"{summary['split']}-wise, folds {summary['folds']}"]
     parts = [("kept by validation", summary), ("last step", summary["last_step"])]
-    for title, part in parts + ([("weight average (EMA)", summary["ema"])] if "ema" in summary else []):
+    parts += [(title, summary[name]) for name, title in (("plain", "last step in the paper's order (no re-ranker)"),
+                                                          ("ema", "weight average (EMA)")) if name in summary]
+    for title, part in parts:
         lines += [f"{title}:",
                   f"  Table I  (angle < 30 deg), Jaccard >  {row(part, 'table_i_jaccard_at_30deg')}",
                   f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}",
@@ -194,9 +204,11 @@ def report(summary: dict) -> str:
 # --- two runs paired fold by fold ----------------------------------------------------------
 
 # Which scoring of a summary to pair: the last step, the checkpoint kept by validation (the
-# summary's top level) or the weight average; and on which images: the test folds, or the
-# validation parts (the images a rule that chooses between two runs may read).
-CHECKPOINTS = {"last": "the last step", "kept": "kept by validation", "ema": "the weight average (EMA)"}
+# summary's top level), the last step without its re-ranker or the weight average; and on which
+# images: the test folds, or the validation parts (the images a rule that chooses between two runs
+# may read).
+CHECKPOINTS = {"last": "the last step", "kept": "kept by validation",
+               "plain": "the last step in the paper's order (no re-ranker)", "ema": "the weight average (EMA)"}
 PARTS = {"test": "the test folds", "validation": "the validation parts"}
 
 
@@ -256,9 +268,12 @@ def pair_folds(a: dict, b: dict, checkpoint: str = "last", names: tuple[str, str
 
     def per_fold(summary: dict, name: str) -> dict[int, tuple[dict[str, bool], dict | None]]:
         """Per fold: each image's correctness, and the machine the fold trained on."""
-        scoring = summary if checkpoint == "kept" else summary.get({"last": "last_step", "ema": "ema"}[checkpoint])
+        scoring = summary if checkpoint == "kept" else summary.get("last_step" if checkpoint == "last" else checkpoint)
         if scoring is None:
-            raise ValueError(f"{name} did not score {CHECKPOINTS[checkpoint]} (a run without --ema)")
+            raise ValueError(f"{name} did not score {CHECKPOINTS[checkpoint]} " + (
+                "(a run without --ema)" if checkpoint == "ema" else
+                "(a run without a re-ranker, or scored by an older grasp-viz: run its grasp-viz cv command again, "
+                "which scores the finished folds without training them)"))
         try:
             if any("per_image" not in result for result in scoring["per_fold"]):
                 raise ValueError(f"{name} has no per-image results (written by an older grasp-viz)")

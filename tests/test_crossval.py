@@ -75,6 +75,11 @@ def test_the_fit_is_each_last_step_on_its_own_training_images(tmp_path):
         scores += [fit, evaluate_items(detector, cornell_items(data, test_ids)).accuracy]
     assert 0 < min(scores) and len(set(scores)) > 1  # scores that tell the images apart
     assert last["fit"]["mean"] == pytest.approx(sum(last["fit"]["per_fold"]) / 2)
+    assert "plain" not in summary  # no re-ranker: the last step is the paper's order
+    with pytest.raises(ValueError, match=r"^A did not score the last step in the paper's order \(no re-ranker\) "
+                                         r"\(a run without a re-ranker, or scored by an older grasp-viz: run its "
+                                         r"grasp-viz cv command again"):
+        pair_folds(summary, summary, "plain")
     assert (f"last step on its own training images: top-1 {100 * last['fit']['mean']:.1f} ± "
             f"{100 * last['fit']['std']:.1f} (per fold") in report(summary)
 
@@ -386,6 +391,21 @@ def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, caps
     # the mean over folds, as cv's summary gives it: the re-ranked mean is cv's last-step accuracy
     # (the checkpoints' own re-rankers are the same fits)
     assert tested["reranked_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
+    # cv scores the last step in the paper's order too, image by image: the checkpoint without its
+    # re-ranker, cv-rerank's plain counts
+    assert cv["plain"]["folds"] == [1, 4]
+    moved = 0
+    for fold, last, plain in zip(summary["folds"], cv["last_step"]["per_fold"], cv["plain"]["per_fold"]):
+        network = Detector.load(tmp_path / "cv" / f"fold{fold['fold']}" / "last.pt", rerank=False)
+        for scored, ids in ((plain, fold["test"]), (plain["validation"], fold["validation"])):
+            items = cornell_items(data, [i["id"] for i in scored["per_image"]])
+            assert scored["per_image"] == evaluate_items(network, items).to_json()["per_image"]
+            assert sum(i["correct"] for i in scored["per_image"]) == ids["plain"]
+        moved += sum(i["top1"] != j["top1"] for i, j in zip(last["per_image"], plain["per_image"]))
+    assert moved  # the re-ranker picked another top-1 on some test images: two scorings, not one twice
+    paired = pair_folds(cv, cv, "plain")  # what cv-compare --checkpoint plain pairs
+    assert [p.a for p in paired] == [f["test"]["plain"] / f["test"]["images"] for f in summary["folds"]]
+    assert "last step in the paper's order (no re-ranker):" in report(cv)
     capsys.readouterr()  # what cv printed
     assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
     assert json.loads((tmp_path / "cv" / "rerank.json").read_text()) == json.loads(json.dumps(summary))

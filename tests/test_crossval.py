@@ -165,6 +165,8 @@ def test_a_call_on_some_folds_adds_them_to_the_summary_of_the_others(tmp_path):
     assert second["folds"] == [1, 3] and second["last_step"]["folds"] == [1, 3] and second["ema"]["folds"] == [1, 3]
     assert second["per_fold"][1] == first["per_fold"][0]
     assert second["last_step"]["fit"]["per_fold"][1] == first["last_step"]["fit"]["per_fold"][0]
+    # and the paper's order (each training fitted a re-ranker) of the fold carried over
+    assert second["plain"]["folds"] == [1, 3] and second["plain"]["per_fold"][1] == first["plain"]["per_fold"][0]
     per = [r["table_i_jaccard_at_30deg"]["0.25"] for r in second["per_fold"]]
     assert second["table_i_jaccard_at_30deg"]["0.25"]["mean"] == pytest.approx(sum(per) / 2)
     assert json.loads((tmp_path / "summary.json").read_text()) == second

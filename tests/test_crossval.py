@@ -399,10 +399,10 @@ def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, caps
     moved = 0
     for fold, last, plain in zip(summary["folds"], cv["last_step"]["per_fold"], cv["plain"]["per_fold"]):
         network = Detector.load(tmp_path / "cv" / f"fold{fold['fold']}" / "last.pt", rerank=False)
-        for scored, ids in ((plain, fold["test"]), (plain["validation"], fold["validation"])):
+        for scored, counts in ((plain, fold["test"]), (plain["validation"], fold["validation"])):
             items = cornell_items(data, [i["id"] for i in scored["per_image"]])
             assert scored["per_image"] == evaluate_items(network, items).to_json()["per_image"]
-            assert sum(i["correct"] for i in scored["per_image"]) == ids["plain"]
+            assert sum(i["correct"] for i in scored["per_image"]) == counts["plain"]
         moved += sum(i["top1"] != j["top1"] for i, j in zip(last["per_image"], plain["per_image"]))
     assert moved  # the re-ranker picked another top-1 on some test images: two scorings, not one twice
     paired = pair_folds(cv, cv, "plain")  # what cv-compare --checkpoint plain pairs

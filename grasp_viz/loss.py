@@ -26,6 +26,16 @@ so that P(graspable) tells a well-regressed candidate from a poor one in the sam
 IoU-aware scores do (Varifocal Loss, Zhang et al. 2021; Quality Focal Loss, Li et al. 2020; here
 without their focal weights). The paper ranks by a score that knows nothing of the box it
 ranks; on Cornell most top-1 failures are boxes 10-25 px beside a GT with Jaccard below 25 %.
+
+Optionally (``std``; the co-author's code, not the paper's text) the offsets' residuals are divided
+by per-term standard deviations before the smooth-L1, as Faster R-CNN's
+``BBOX_NORMALIZE_STDS`` (0.1, 0.1, 0.2, 0.2 and 0.2 on his t_theta, which is in units of 90/k:
+0.1 on this module's 180/k), and ``alpha`` is then his implicit weight, 2 (docs/fcgn-reference.md,
+Sec. 4). smoothL1(r / s) = smoothL1_s(r) / s: the term is in its linear regime from a
+residual of s (5.4 px of a 54 px anchor, where the paper's form stays quadratic up to 54 px),
+and it pulls at small residuals 10-20 times harder against the classification term. On
+folder 01 the models of the paper's form place a top-1's centre along the jaw axis almost at
+its anchor's centre (slope 0.1 of the GT's offset there, even on their own training images).
 """
 
 from __future__ import annotations
@@ -147,7 +157,8 @@ def rank_loss(score: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
 
 def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
               ignore: torch.Tensor | None = None, rank_weight: float = 0.0,
-              quality: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+              quality: torch.Tensor | None = None, alpha: float = ALPHA,
+              std: tuple[float, ...] | None = None) -> dict[str, torch.Tensor]:
     """Eq. (3)-(5) on the network's raw outputs.
 
     Args:
@@ -157,8 +168,10 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
         rank_weight: weight of the listwise ranking term ``rank_loss`` (0: the paper's loss).
         quality: ``(B, A)`` the positives' classification targets (``box_quality``); ``None``: 1,
             the paper's.
+        alpha: weight of the regression term (the paper's 10).
+        std: 5 divisors of the offsets' residuals (the module docstring); ``None``: 1, the paper's.
     Returns:
-        ``{"loss", "cls", "reg", "rank"}`` scalars (``loss = cls + ALPHA * reg + rank_weight * rank``)
+        ``{"loss", "cls", "reg", "rank"}`` scalars (``loss = cls + alpha * reg + rank_weight * rank``)
         and ``"positives"``. With no positive in the batch the loss is 0 (finite), as no
         negative is mined.
     """
@@ -175,8 +188,9 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
     negative = hard_negatives(score, positive, ignore=ignore)
     n = positive.sum().clamp(min=1).float()
     cls = ce[positive | negative].sum() / n
-    reg = F.smooth_l1_loss(deltas[positive], target_deltas[positive], beta=1.0, reduction="sum") / n
+    scale = 1.0 if std is None else deltas.new_tensor(std)  # (5,)
+    reg = F.smooth_l1_loss(deltas[positive] / scale, target_deltas[positive] / scale, beta=1.0, reduction="sum") / n
     ignored = torch.zeros(()) if ignore is None else ignore.sum()
     rank = rank_loss(logits[..., 1] - logits[..., 0], positive) if rank_weight else torch.zeros(())
-    return {"loss": cls + ALPHA * reg + rank_weight * rank, "cls": cls, "reg": reg, "rank": rank,
+    return {"loss": cls + alpha * reg + rank_weight * rank, "cls": cls, "reg": reg, "rank": rank,
             "positives": positive.sum(), "ignored": ignored}

@@ -39,7 +39,7 @@ from grasp_viz.data import GraspDataset, collate, cornell_items, image_hash
 from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint, resolve_device
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
-from grasp_viz.loss import NEG_POS_RATIO, box_quality, fcgn_loss, hard_negatives, not_wrong, targets
+from grasp_viz.loss import ALPHA, NEG_POS_RATIO, box_quality, fcgn_loss, hard_negatives, not_wrong, targets
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN, load_imagenet
 from grasp_viz.paths import DEMO_ROOT
@@ -90,6 +90,10 @@ class TrainConfig:
     # A positive's classification target is its decoded box's Jaccard with its GT, not 1
     # (loss.box_quality: an IoU-aware score; not the paper's).
     quality_target: bool = False
+    # The regression term's weight, and divisors of its residuals (loss.fcgn_loss; None: the paper's
+    # un-normalised offsets). The co-author's code: reg_weight 2, target_std (0.1, 0.1, 0.2, 0.2, 0.1).
+    reg_weight: float = ALPHA
+    target_std: tuple[float, float, float, float, float] | None = None
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
@@ -126,6 +130,7 @@ def config_dict(cfg: TrainConfig) -> dict:
     """``cfg`` as a checkpoint records it (paths as strings)."""
     config = {key: str(value) if isinstance(value, Path) else value for key, value in asdict(cfg).items()}
     config["extra"] = [str(root) for root in cfg.extra]
+    config["target_std"] = None if cfg.target_std is None else [float(s) for s in cfg.target_std]
     return config
 
 
@@ -225,6 +230,10 @@ def train(cfg: TrainConfig) -> Path:
     for name in ("iterations", "batch_size", "eval_every"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, not {getattr(cfg, name)}")
+    if not cfg.reg_weight >= 0 or cfg.target_std is not None and (
+            len(cfg.target_std) != 5 or not all(0 < s < float("inf") for s in cfg.target_std)):
+        raise ValueError(f"--reg-weight must be 0 or more and --target-std 5 positive numbers, not "
+                         f"{cfg.reg_weight} and {cfg.target_std}")
     # Checkpoints first: a bad file is an error before minutes of loading images.
     init = read_checkpoint(cfg.init) if cfg.init is not None else None
     resume = read_checkpoint(cfg.resume, resumable=True) if cfg.resume is not None else None
@@ -354,7 +363,7 @@ def train(cfg: TrainConfig) -> Path:
             score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
             ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
         quality = box_quality(outputs, gts, matches, anchors) if cfg.quality_target else None
-        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss, quality)
+        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss, quality, cfg.reg_weight, cfg.target_std)
         if not all_agree(torch.isfinite(losses["loss"]), world):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)

@@ -188,3 +188,21 @@ def test_quality_targets_soften_only_the_positives():
     ones = torch.ones(1, 8)
     paper = fcgn_loss({"logits": logits.detach(), "deltas": zeros}, matches, zeros)
     assert fcgn_loss({"logits": logits.detach(), "deltas": zeros}, matches, zeros, quality=ones)["cls"].item() == pytest.approx(paper["cls"].item())
+
+
+def test_normalised_targets_by_hand():
+    # The co-author's form: tx off by 0.05 and t_theta by 0.3, divided by 0.1 -> residuals 0.5
+    # (quadratic: 0.5 * 0.5^2 = 0.125) and 3 (linear: 3 - 0.5 = 2.5); weight 2 -> 2 * 2.625.
+    # The paper's form on the same: 0.5 * (0.05^2 + 0.3^2) = 0.04625, weight 10.
+    deltas = torch.zeros(1, 8, 5)
+    target = torch.zeros(1, 8, 5)
+    target[0, 0, 0], target[0, 0, 4] = 0.05, 0.3
+    matches = torch.full((1, 8), UNMATCHED)
+    matches[0, 0] = 0
+    outputs = {"logits": torch.zeros(1, 8, 2), "deltas": deltas}
+    code = fcgn_loss(outputs, matches, target, alpha=2.0, std=(0.1, 0.1, 0.2, 0.2, 0.1))
+    paper = fcgn_loss(outputs, matches, target)
+    assert code["reg"].item() == pytest.approx(2.625)
+    assert code["loss"].item() == pytest.approx(4 * math.log(2) + 2 * 2.625)
+    assert paper["reg"].item() == pytest.approx(0.04625)
+    assert code["cls"].item() == pytest.approx(paper["cls"].item())

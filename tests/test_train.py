@@ -405,3 +405,22 @@ def test_two_processes_train_in_step_and_rank_0_writes_the_checkpoint(tmp_path):
     assert [h["step"] for h in checkpoint["history"]] == [1, 2, 3]
     assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 3  # one writer
     assert Detector.load(out / "last.pt").model.backbone_name == "mobilenet_v2"
+
+
+def test_the_regression_form_is_wired_into_training(tmp_path):
+    from grasp_viz.cli import main
+
+    histories = {}
+    for name, flags in (("paper", []), ("code", ["--reg-weight", "2", "--target-std", "0.1", "0.1", "0.2", "0.2", "0.1"])):
+        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+                     "--val-fraction", "0", "--no-progress", *flags, "--out", str(tmp_path / name)]) == 0
+        last = torch.load(tmp_path / name / "last.pt", weights_only=True)
+        histories[name] = last["history"]
+    assert last["config"]["reg_weight"] == 2.0 and last["config"]["target_std"] == [0.1, 0.1, 0.2, 0.2, 0.1]
+    # step 1: the same weights and batch; untrained heads regress nothing, so every residual is
+    # its target, and dividing by 0.1-0.2 makes the term larger, the classification the same
+    paper, code = histories["paper"][0], histories["code"][0]
+    assert code["cls"] == pytest.approx(paper["cls"]) and code["reg"] > 2 * paper["reg"]
+    assert code["loss"] == pytest.approx(code["cls"] + 2 * code["reg"])
+    with pytest.raises(ValueError, match="--target-std 5 positive numbers"):
+        train(TrainConfig(iterations=1, pretrained=None, target_std=(0.1, 0.1, 0.2, 0.2, 0.0), out=tmp_path / "bad"))

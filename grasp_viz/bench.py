@@ -131,7 +131,8 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
     rows.append(line(f"3. metric, {len(items)} images vs 1", "all", ta, "one", tb))
 
     # 4. training throughput vs forward + backward alone
-    model = FCGN(detector.model.backbone_name, k=detector.anchors.k).to(memory_format=torch.channels_last)
+    model = FCGN(detector.model.backbone_name, k=detector.anchors.k, output_stride=detector.model.stride)
+    model = model.to(memory_format=torch.channels_last)
     model.train()
     optimizer = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.9)
     data = GraspDataset(items, train=True)

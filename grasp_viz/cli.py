@@ -278,6 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--eval-every", type=int, help="iterations between validations")
         p.add_argument("--anchor-size", type=float)
         p.add_argument("--k", type=int, help="anchor angles per cell")
+        p.add_argument("--output-stride", type=int, choices=(32, 16), help="input pixels per feature-map cell: 32 "
+                       "(the paper's 10 x 10 map at 320 px) or 16 (the last stage dilated; not the paper's)")
         p.add_argument("--full-share", type=float, metavar="SHARE",
                        help="share of each batch taken from the full images rather than the --crops (default: by count)")
         p.add_argument("--border-positives", type=float, metavar="DEG",

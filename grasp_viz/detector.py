@@ -198,7 +198,7 @@ class Detector:
         checkpoint = read_checkpoint(path)
         try:
             anchors = AnchorConfig(**{**checkpoint["anchors"], "angles": tuple(checkpoint["anchors"]["angles"])})
-            model = FCGN(checkpoint["model"]["backbone"], k=anchors.k)
+            model = FCGN(checkpoint["model"]["backbone"], k=anchors.k, output_stride=anchors.stride)
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} is not a grasp-viz checkpoint: bad model or anchors ({error})") from error
         load_weights(model, checkpoint, path)

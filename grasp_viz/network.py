@@ -11,6 +11,11 @@ Both stop before the ImageNet classifier (``classifier`` / ``fc``), which FCGN d
 ``load_imagenet`` drops those keys from the file and loads everything else strictly.
 
 At stride 32 a 320x320 input gives a 10x10 grid and 640x480 a 15x20 grid (H x W).
+``output_stride=16`` (not the paper's) keeps the last stage at the resolution before it, its
+3x3 convolutions dilated by 2 instead (DeepLab's atrous backbone, Chen et al. 2017): the same
+weights, a 20x20 grid at 320 px, anchors 16 px apart. On folder 01 a top-1's centre sits on its
+anchor's centre along the jaw axis, wherever the GT is along it (model/README.md): the grid's
+pitch is then the error, and most top-1 failures are such a slide.
 Outputs are per anchor, ordered cell-major: anchor ``a`` of the cell at ``(row, col)`` is
 index ``(row * W + col) * k + a``.
 """
@@ -44,10 +49,12 @@ def _kaiming_init(module: nn.Module) -> None:
 # --- MobileNetV2 -------------------------------------------------------------------------
 
 
-def _conv_bn_relu6(c_in: int, c_out: int, kernel: int, stride: int = 1, groups: int = 1) -> nn.Sequential:
+def _conv_bn_relu6(c_in: int, c_out: int, kernel: int, stride: int = 1, groups: int = 1,
+                   dilation: int = 1) -> nn.Sequential:
     """torchvision's ``Conv2dNormActivation``: children ``0`` conv, ``1`` BN, ``2`` ReLU6."""
     return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel, stride, padding=kernel // 2, groups=groups, bias=False),
+        nn.Conv2d(c_in, c_out, kernel, stride, padding=dilation * (kernel // 2), dilation=dilation, groups=groups,
+                  bias=False),
         nn.BatchNorm2d(c_out),
         nn.ReLU6(inplace=True),
     )
@@ -56,7 +63,7 @@ def _conv_bn_relu6(c_in: int, c_out: int, kernel: int, stride: int = 1, groups: 
 class InvertedResidual(nn.Module):
     """Expand (1x1) -> depthwise 3x3 -> linear project (1x1), plus identity when shapes allow."""
 
-    def __init__(self, c_in: int, c_out: int, stride: int, expand_ratio: int):
+    def __init__(self, c_in: int, c_out: int, stride: int, expand_ratio: int, dilation: int = 1):
         super().__init__()
         hidden = c_in * expand_ratio
         self.use_residual = stride == 1 and c_in == c_out
@@ -64,7 +71,7 @@ class InvertedResidual(nn.Module):
         expand = [_conv_bn_relu6(c_in, hidden, 1)] if expand_ratio != 1 else []
         self.conv = nn.Sequential(
             *expand,
-            _conv_bn_relu6(hidden, hidden, 3, stride, groups=hidden),
+            _conv_bn_relu6(hidden, hidden, 3, stride, groups=hidden, dilation=dilation),
             nn.Conv2d(hidden, c_out, 1, bias=False),
             nn.BatchNorm2d(c_out),
         )
@@ -74,21 +81,28 @@ class InvertedResidual(nn.Module):
 
 
 class MobileNetV2(nn.Module):
-    """MobileNetV2 (width 1.0) up to ``features.18``: (B, 3, H, W) -> (B, 1280, H/32, W/32)."""
+    """MobileNetV2 (width 1.0) up to ``features.18``: (B, 3, H, W) -> (B, 1280, H/s, W/s),
+    s = ``output_stride`` (32, or 16: the 160-channel stage does not stride, and from its second
+    block on its depthwise convolutions and the next stage's are dilated by 2)."""
 
     arch = "mobilenet_v2"
     out_channels = 1280
     # (expand ratio t, output channels c, repeats n, first stride s), from the paper's Table 2.
     SETTINGS = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1))
 
-    def __init__(self):
+    def __init__(self, output_stride: int = 32):
         super().__init__()
         layers = [_conv_bn_relu6(3, 32, 3, stride=2)]
-        c_in = 32
+        c_in, stride, dilation = 32, 2, 1
         for t, c, n, s in self.SETTINGS:
+            if stride * s > output_stride:  # dilate instead of striding: the same receptive field
+                s, next_dilation = 1, dilation * s
+            else:
+                stride, next_dilation = stride * s, dilation
             for i in range(n):
-                layers.append(InvertedResidual(c_in, c, s if i == 0 else 1, t))
+                layers.append(InvertedResidual(c_in, c, s if i == 0 else 1, t, dilation if i == 0 else next_dilation))
                 c_in = c
+            dilation = next_dilation
         layers.append(_conv_bn_relu6(c_in, self.out_channels, 1))
         self.features = nn.Sequential(*layers)
         _kaiming_init(self)
@@ -105,11 +119,13 @@ class BasicBlock(nn.Module):
 
     expansion = 1
 
-    def __init__(self, c_in: int, planes: int, stride: int, downsample: nn.Module | None):
+    def __init__(self, c_in: int, planes: int, stride: int, downsample: nn.Module | None,
+                 dilation: tuple[int, int] = (1, 1)):
         super().__init__()
-        self.conv1 = nn.Conv2d(c_in, planes, 3, stride, padding=1, bias=False)
+        d1, d2 = dilation  # of the (strided) first 3x3 conv, of the second
+        self.conv1 = nn.Conv2d(c_in, planes, 3, stride, padding=d1, dilation=d1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, padding=1, bias=False)
+        self.conv2 = nn.Conv2d(planes, planes, 3, padding=d2, dilation=d2, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
         self.relu = nn.ReLU(inplace=True)
         self.downsample = downsample
@@ -125,11 +141,13 @@ class Bottleneck(nn.Module):
 
     expansion = 4
 
-    def __init__(self, c_in: int, planes: int, stride: int, downsample: nn.Module | None):
+    def __init__(self, c_in: int, planes: int, stride: int, downsample: nn.Module | None,
+                 dilation: tuple[int, int] = (1, 1)):
         super().__init__()
+        d = dilation[0]  # of the (strided) 3x3 conv; no 3x3 conv follows it
         self.conv1 = nn.Conv2d(c_in, planes, 1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, stride, padding=1, bias=False)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, padding=d, dilation=d, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
         self.conv3 = nn.Conv2d(planes, planes * self.expansion, 1, bias=False)
         self.bn3 = nn.BatchNorm2d(planes * self.expansion)
@@ -152,19 +170,28 @@ RESNET_LAYERS = {
 }
 
 
-def _resnet_stage(block: type[BasicBlock | Bottleneck], c_in: int, planes: int, n: int, stride: int) -> nn.Sequential:
-    """``n`` blocks; the first one strides and, if the shape changes, projects the shortcut."""
+def _resnet_stage(block: type[BasicBlock | Bottleneck], c_in: int, planes: int, n: int, stride: int,
+                  dilate: bool = False) -> nn.Sequential:
+    """``n`` blocks; the first one strides and, if the shape changes, projects the shortcut.
+    ``dilate``: none strides, and every 3x3 convolution after the one that would have strided
+    is dilated by ``stride`` instead, so that the features at every ``stride``-th pixel are
+    exactly the striding stage's (torchvision's ``replace_stride_with_dilation`` leaves a
+    BasicBlock's second convolution undilated, which is not).
+    """
     c_out = planes * block.expansion
+    dilation, stride = (stride, 1) if dilate else (1, stride)
     downsample = None
     if stride != 1 or c_in != c_out:
         downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
-    return nn.Sequential(block(c_in, planes, stride, downsample), *(block(c_out, planes, 1, None) for _ in range(n - 1)))
+    return nn.Sequential(block(c_in, planes, stride, downsample, (1, dilation)),
+                         *(block(c_out, planes, 1, None, (dilation, dilation)) for _ in range(n - 1)))
 
 
 class ResNet(nn.Module):
-    """ResNet up to ``layer4``: (B, 3, H, W) -> (B, 512 or 2048, H/32, W/32)."""
+    """ResNet up to ``layer4``: (B, 3, H, W) -> (B, 512 or 2048, H/s, W/s), s = ``output_stride``
+    (32, or 16: ``layer4`` does not stride, and its 3x3 convolutions after the first are dilated by 2)."""
 
-    def __init__(self, depth: int):
+    def __init__(self, depth: int, output_stride: int = 32):
         super().__init__()
         block, blocks_per_stage = RESNET_LAYERS[depth]
         self.arch = f"resnet{depth}"
@@ -174,7 +201,7 @@ class ResNet(nn.Module):
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         stages, c_in = [], 64
         for planes, n, stride in zip((64, 128, 256, 512), blocks_per_stage, (1, 2, 2, 2)):
-            stages.append(_resnet_stage(block, c_in, planes, n, stride))
+            stages.append(_resnet_stage(block, c_in, planes, n, stride, dilate=planes == 512 and output_stride == 16))
             c_in = planes * block.expansion
         self.layer1, self.layer2, self.layer3, self.layer4 = stages
         self.out_channels = c_in
@@ -185,6 +212,7 @@ class ResNet(nn.Module):
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
 
 
+OUTPUT_STRIDES = (32, 16)  # the paper's, and the dilated last stage (module docstring)
 BACKBONES = {
     "mobilenet_v2": MobileNetV2,
     "resnet18": partial(ResNet, 18),
@@ -220,20 +248,21 @@ class FCGN(nn.Module):
 
     * ``"deltas"``: ``(B, H'*W'*k, 5)``, the encoded ``(x, y, w, h, theta)`` offsets per anchor;
     * ``"logits"``: ``(B, H'*W'*k, 2)``; class 1 = graspable, class 0 = not graspable;
-    * ``"grid"``: ``(H', W')``, python ints, the feature map size (``H / 32``, ``W / 32``).
+    * ``"grid"``: ``(H', W')``, python ints, the feature map size (``H / stride``, ``W / stride``).
 
     Rows are ordered ``(row * W' + col) * k + a`` (see ``flatten_anchors``).
     """
 
-    stride = 32
-
-    def __init__(self, backbone: str = "mobilenet_v2", k: int = 6):
+    def __init__(self, backbone: str = "mobilenet_v2", k: int = 6, output_stride: int = 32):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {backbone!r}; choices: {', '.join(BACKBONES)}")
+        if output_stride not in OUTPUT_STRIDES:
+            raise ValueError(f"output stride {output_stride!r}: one of {', '.join(map(str, OUTPUT_STRIDES))} px")
         self.backbone_name = backbone
         self.k = k
-        self.backbone = BACKBONES[backbone]()
+        self.stride = output_stride  # input pixels per feature-map cell
+        self.backbone = BACKBONES[backbone](output_stride=output_stride)
         c = self.backbone.out_channels
         self.reg_head = nn.Conv2d(c, 5 * k, 3, padding=1)
         self.cls_head = nn.Conv2d(c, 2 * k, 3, padding=1)

@@ -71,6 +71,9 @@ class TrainConfig:
     pretrained: Path | None = Path(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS else None
     anchor_size: float = 54.0  # the paper's 54 x 54
     k: int = 6  # anchor angles per cell
+    # Input pixels per feature-map cell: 32, the paper's 10 x 10 map at 320 px; 16, a 20 x 20 map
+    # from the same backbone with its last stage dilated (network.py; not the paper's).
+    output_stride: int = 32
     anchor_offset: float = 0.0  # turn the k anchor angles (deg); 90/k: 0 and 90 at bin centres (not the paper's)
     # Share of each batch drawn from the full images (dataset and extra roots) rather than the
     # crops; None: every training image as often as any other (crops are then 95 % of Cornell's).
@@ -123,7 +126,8 @@ class TrainConfig:
     progress: bool = True
 
     def anchors(self) -> AnchorConfig:
-        return AnchorConfig(size=self.anchor_size, angles=default_angles(self.k, self.anchor_offset))
+        return AnchorConfig(stride=self.output_stride, size=self.anchor_size,
+                            angles=default_angles(self.k, self.anchor_offset))
 
 
 def config_dict(cfg: TrainConfig) -> dict:
@@ -257,7 +261,7 @@ def train(cfg: TrainConfig) -> Path:
     val_items = cornell_items(data, val_ids, store)
     anchors = cfg.anchors()
 
-    model = FCGN(cfg.backbone, k=anchors.k)
+    model = FCGN(cfg.backbone, k=anchors.k, output_stride=anchors.stride)
     if init is not None:
         load_weights(model, init, cfg.init)
     elif cfg.pretrained is not None and resume is None:

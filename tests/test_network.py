@@ -136,6 +136,30 @@ def test_attributes_and_unknown_backbone():
     assert (model.backbone_name, model.k, model.stride) == ("resnet34", 4, 32)
     with pytest.raises(ValueError, match="resnet50"):
         FCGN("vgg16")
+    with pytest.raises(ValueError, match="output stride 8: one of 32, 16 px"):
+        FCGN(output_stride=8)
+
+
+@pytest.mark.parametrize("backbone", ["mobilenet_v2", "resnet18", "resnet50"])
+def test_output_stride_16_is_the_same_backbone_sampled_twice_as_densely(backbone, request):
+    # The atrous algorithm is exact: with the stride-32 model's weights, the dilated backbone's
+    # features at every other cell are the stride-32 features (eval mode: batch norms per pixel),
+    # borders included (zero padding 2 at dilation 2 covers what padding 1 covered).
+    torch.manual_seed(0)
+    coarse = FCGN(backbone).eval()
+    if backbone == "mobilenet_v2":  # at its random init MobileNetV2's features vanish (1e-8)
+        load_imagenet(coarse, request.getfixturevalue("mobilenet_weights"))
+    fine = FCGN(backbone, output_stride=16).eval()
+    fine.load_state_dict(coarse.state_dict())  # the same weights: nothing to learn anew but the heads' map
+    x = torch.rand(1, 3, 96, 128)
+    with torch.no_grad():
+        a, b = coarse.backbone(x), fine.backbone(x)
+        out = fine(torch.rand(2, 3, 320, 320))
+    assert a.shape[-2:] == (3, 4) and b.shape[-2:] == (6, 8) and fine.stride == 16
+    assert a.std() > 0.1  # features of a working scale, not a vanished signal
+    torch.testing.assert_close(b[..., ::2, ::2], a, rtol=1e-3, atol=1e-4)  # float sums in another order
+    assert not torch.allclose(b[..., 1::2, 1::2], a, atol=1e-2)  # the cells between are new
+    assert out["grid"] == (20, 20) and out["deltas"].shape == (2, 2400, 5) and out["logits"].shape == (2, 2400, 2)
 
 
 def test_rejects_non_rgb_input():

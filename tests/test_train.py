@@ -1,5 +1,6 @@
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -424,3 +425,22 @@ def test_the_regression_form_is_wired_into_training(tmp_path):
     assert code["loss"] == pytest.approx(code["cls"] + 2 * code["reg"])
     with pytest.raises(ValueError, match="--target-std 5 positive numbers"):
         train(TrainConfig(iterations=1, pretrained=None, target_std=(0.1, 0.1, 0.2, 0.2, 0.0), out=tmp_path / "bad"))
+
+
+def test_output_stride_16_trains_loads_and_fine_tunes_from_stride_32(tmp_path):
+    from grasp_viz.cli import main
+
+    common = ["--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--val-fraction", "0", "--no-progress",
+              "--no-rerank"]
+    assert main(["train", *common, "--no-pretrained", "--out", str(tmp_path / "coarse")]) == 0
+    # the same weights' shapes: a stride-32 run starts a stride-16 one (the recipe's second phase)
+    assert main(["train", *common, "--output-stride", "16", "--init", str(tmp_path / "coarse" / "last.pt"),
+                 "--out", str(tmp_path / "fine")]) == 0
+    detector = Detector.load(tmp_path / "fine" / "last.pt")
+    assert detector.anchors.stride == detector.model.stride == 16
+    prediction = detector.predict(np.zeros((480, 640, 3), np.uint8))
+    assert prediction.grid == (20, 20) and prediction.grasps.shape == (2400, 5)
+    # anchor centres 16 px apart in the input, (i + 1/2) * 16: 8, 24, ... 312
+    assert sorted(set(detector.anchors.anchors((20, 20))[:, 0].tolist()))[:3] == [8.0, 24.0, 40.0]
+    coarse = Detector.load(tmp_path / "coarse" / "last.pt")
+    assert coarse.anchors.stride == 32 and coarse.predict(np.zeros((480, 640, 3), np.uint8)).grid == (10, 10)

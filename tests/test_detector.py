@@ -39,16 +39,21 @@ def test_decode_outputs_of_zero_deltas_are_the_anchors():
     assert scores[0, 0] == pytest.approx(0.75, abs=1e-6)
 
 
-def test_anchors_of_another_stride_than_the_network_are_refused(tmp_path):
-    # a checkpoint's anchors on a 16 px grid would be 20 x 20 cells where the network gives 10 x 10
-    model = FCGN("mobilenet_v2")
+def test_the_anchors_stride_is_the_networks_and_another_is_refused(tmp_path):
+    # A checkpoint stores the output stride once, as its anchors' stride: 16 loads the dilated
+    # network (a 20 x 20 map at 320 px, 2,400 anchors); 8 is no network's, and the error names
+    # the file; a model and anchors that disagree can only be put together in code.
     path = tmp_path / "stride16.pt"
-    torch.save(checkpoint_dict(model, AnchorConfig(stride=16)), path)
-    with pytest.raises(ValueError, match=re.escape(f"{path} is not a grasp-viz checkpoint: the anchors' stride is "
-                                                   "16 px, the network's 32")):
+    torch.save(checkpoint_dict(FCGN("mobilenet_v2", output_stride=16), AnchorConfig(stride=16)), path)
+    detector = Detector.load(path)
+    assert detector.model.stride == 16 and detector.grid((320, 320)) == (20, 20)
+    assert detector.predict(np.zeros((320, 320, 3), np.uint8)).grasps.shape == (20 * 20 * 6, 5)
+    torch.save(checkpoint_dict(FCGN("mobilenet_v2"), AnchorConfig(stride=8)), path)
+    with pytest.raises(ValueError, match=re.escape(f"{path} is not a grasp-viz checkpoint: bad model or anchors "
+                                                   "(output stride 8: one of 32, 16 px)")):
         Detector.load(path)
     with pytest.raises(ValueError, match=re.escape("the anchors' stride is 16 px, the network's 32")):
-        Detector(model, AnchorConfig(stride=16), {})  # made in code, not loaded
+        Detector(FCGN("mobilenet_v2"), AnchorConfig(stride=16), {})
 
 
 def test_predict_maps_the_centre_crop_back_to_image_pixels():

@@ -28,11 +28,11 @@ class Page(NamedTuple):
 
 
 WALKTHROUGH = [
-    Page("1. Oriented anchors", "Every cell of the backbone's 10 x 10 map (stride 32 px at 320 px input) carries k "
+    Page("1. Oriented anchors", "Every cell of the backbone's feature map (10 x 10 at 320 px input: the paper's stride, 32 px) carries k "
          "anchors, squares of one size (54 px in the paper) turned to k angles 180/k apart (Sec. IV-B). Drawn: the "
          "chosen GT's cell and its k anchors; move the k slider to turn more of them.", ("cell", "anchors")),
     Page("2. The GT's cell", "A ground-truth grasp is matched only in the cell that holds its centre: "
-         "column = ceil(x / 32), row = ceil(y / 32), counted from 1 (Sec. IV-C). Pick a GT below.", ("gt", "cell")),
+         "column = ceil(x / stride), row = ceil(y / stride), counted from 1 (Sec. IV-C). Pick a GT below.", ("gt", "cell")),
     Page("3. The matched anchor", "Of that cell's k anchors, the positive is the one whose angle is within 90/k of "
          "the GT's (mod 180). Every other anchor of the image is a negative. No IoU is computed.",
          ("gt", "anchors", "matched")),
@@ -146,10 +146,12 @@ class MatchingStats:
         return (self.anchors - self.positives) / max(self.positives, 1)
 
 
-def matching_stats(gts: np.ndarray, grid: tuple[int, int], size: float, k: int) -> tuple[MatchingStats, np.ndarray, AnchorConfig]:
-    """Re-run the matching with ``k`` angles and anchors of ``size`` px; returns the counts, the
-    per-anchor matches and the config (for drawing its anchors)."""
-    config = AnchorConfig(size=size, angles=default_angles(k))
+def matching_stats(gts: np.ndarray, grid: tuple[int, int], size: float, k: int,
+                   stride: int = 32) -> tuple[MatchingStats, np.ndarray, AnchorConfig]:
+    """Re-run the matching with ``k`` angles and anchors of ``size`` px on the ``grid`` of a
+    network of output ``stride`` (the model's: its cells are the grid's); returns the counts,
+    the per-anchor matches and the config (for drawing its anchors)."""
+    config = AnchorConfig(stride=stride, size=size, angles=default_angles(k))
     m = match(torch.tensor(np.asarray(gts, float).reshape(-1, 5)), grid, config).numpy()
     n = int((m != UNMATCHED).sum())
     return MatchingStats(n, len(m), min(NEG_POS_RATIO * n, len(m) - n)), m, config

@@ -46,6 +46,12 @@ def test_matching_stats_for_k_and_size():
     assert stats.ratio == pytest.approx(299)
     stats4, _, config4 = matching_stats(gts, (10, 10), 40, 4)
     assert stats4.anchors == 400 and config4.size == 40 and config4.k == 4
+    # a stride-16 model's 20 x 20 grid, cells of 16 px: the first two GTs still share one (column
+    # ceil(100 / 16) = ceil(102 / 16) = 7, row ceil(200 / 16) = ceil(202 / 16) = 13, 0-based cell
+    # 12 * 20 + 6) and a bin; the third is in row ceil(50 / 16) = 4, column ceil(250 / 16) = 16
+    stats16, m16, config16 = matching_stats(gts, (20, 20), 54, 6, stride=16)
+    assert config16.stride == 16 and (stats16.positives, stats16.anchors) == (2, 2400)
+    assert sorted(np.nonzero(m16 != UNMATCHED)[0] // 6) == [3 * 20 + 15, 12 * 20 + 6]
 
 
 def test_mined_negatives_are_the_losses():

@@ -73,7 +73,7 @@ class TeachPanel(Panel):
             h["teach_text"].content = "This image has no labels to explain."
         else:
             grid, model = s.prediction.grid, session.detector.anchors
-            stats, matches, config = matching_stats(gts, grid, view.teach_size, view.teach_k)
+            stats, matches, config = matching_stats(gts, grid, view.teach_size, view.teach_k, model.stride)
             e = explain_gt(gts[gt], grid, config)
             paper, iou, iou_matches = iou_vs_paper(gts, grid, model)
             own = s.prediction.deltas is not None  # the embedded model's outputs (not another detector's)

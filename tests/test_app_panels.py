@@ -156,6 +156,35 @@ def test_teach_overlays_follow_the_page_the_show_all_switch_and_the_tab(labelled
         assert tab.handles["tab Teach"].visible is False and tab.handles["tab Browse"].visible is True
 
 
+def test_teach_explains_a_stride_16_model_on_its_own_cells():
+    # the panel's matching and cell are the loaded model's: 16 px cells of a 20 x 20 grid
+    import torch
+
+    from grasp_viz.anchors import AnchorConfig
+    from grasp_viz.augment import warp_grasps
+    from grasp_viz.detector import Detector, input_transform
+    from grasp_viz.network import FCGN
+    from grasp_viz.teach import explain_gt
+
+    torch.manual_seed(0)
+    detector = Detector(FCGN(output_stride=16).eval(), AnchorConfig(stride=16), {})
+    with running(Session(open_entries(DEMO_ROOT), detector)) as app, raw_tabs(app, 1) as (tab,):
+        cid = tab.client.client_id
+        app.show_tab(cid, "Teach")
+        tab.view.teach, tab.view.teach_gt = True, 1
+        app.mark(cid)
+        entry = app.session.entries[app.session.index_of[tab.shown[0]]]
+        gt = warp_grasps(entry.pos, input_transform(app.session.image(entry.id).shape[:2]))[1]
+        expected = explain_gt(gt, (20, 20), AnchorConfig(stride=16))
+        assert f"/ 16) = {expected.column}" in expected.text
+        wait_for(lambda: expected.text in tab.handles["teach_text"].content, what="the stride-16 explanation")
+        wait_for(lambda: "/overlay/teach/cell" in tab.overlays.sent, what="the cell drawn")
+        segments = tab.overlays.sent["/overlay/teach/cell"][4]  # (4, 2, 3): a square, image pixels
+        crop_scale = np.linalg.norm(input_transform(app.session.image(entry.id).shape[:2])[:, 0])
+        np.testing.assert_allclose(np.linalg.norm(segments[:, 1, :2] - segments[:, 0, :2], axis=1),
+                                   16 / crop_scale, rtol=1e-5)
+
+
 def test_a_slider_move_resends_only_the_predictions(labelled):
     app, _ = labelled
     with raw_tabs(app, 1) as (tab,):

@@ -33,9 +33,8 @@ by per-term standard deviations before the smooth-L1, as Faster R-CNN's
 0.1 on this module's 180/k), and ``alpha`` is then his implicit weight, 2 (docs/fcgn-reference.md,
 Sec. 4). smoothL1(r / s) = smoothL1_s(r) / s: the term is in its linear regime from a
 residual of s (5.4 px of a 54 px anchor, where the paper's form stays quadratic up to 54 px),
-and it pulls at small residuals 10-20 times harder against the classification term. On
-folder 01 the models of the paper's form place a top-1's centre along the jaw axis almost at
-its anchor's centre (slope 0.1 of the GT's offset there, even on their own training images).
+and it pulls at small residuals 10-20 times harder against the classification term. Measured
+as a fine-tune on folder 01 it scored no better than the paper's form (model/README.md).
 """
 
 from __future__ import annotations

@@ -13,9 +13,9 @@ Both stop before the ImageNet classifier (``classifier`` / ``fc``), which FCGN d
 At stride 32 a 320x320 input gives a 10x10 grid and 640x480 a 15x20 grid (H x W).
 ``output_stride=16`` (not the paper's) keeps the last stage at the resolution before it, its
 3x3 convolutions dilated by 2 instead (DeepLab's atrous backbone, Chen et al. 2017): the same
-weights, a 20x20 grid at 320 px, anchors 16 px apart. On folder 01 a top-1's centre sits on its
-anchor's centre along the jaw axis, wherever the GT is along it (model/README.md): the grid's
-pitch is then the error, and most top-1 failures are such a slide.
+weights, a 20x20 grid at 320 px, anchors 16 px apart. Why: on folder 01 a top-1's centre stays
+near its anchor's centre along the jaw axis, so a finer grid might place it nearer the GT. As a
+fine-tune from stride-32 weights it scored no better (model/README.md, "Output stride 16").
 Outputs are per anchor, ordered cell-major: anchor ``a`` of the cell at ``(row, col)`` is
 index ``(row * W + col) * k + a``.
 """

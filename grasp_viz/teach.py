@@ -147,9 +147,10 @@ class MatchingStats:
 
 
 def matching_stats(gts: np.ndarray, grid: tuple[int, int], size: float, k: int,
-                   stride: int = 32) -> tuple[MatchingStats, np.ndarray, AnchorConfig]:
+                   stride: int) -> tuple[MatchingStats, np.ndarray, AnchorConfig]:
     """Re-run the matching with ``k`` angles and anchors of ``size`` px on the ``grid`` of a
-    network of output ``stride`` (the model's: its cells are the grid's); returns the counts,
+    network of output ``stride`` (the model's, required: a default was how a 20 x 20 grid once
+    got 32 px cells); returns the counts,
     the per-anchor matches and the config (for drawing its anchors)."""
     config = AnchorConfig(stride=stride, size=size, angles=default_angles(k))
     m = match(torch.tensor(np.asarray(gts, float).reshape(-1, 5)), grid, config).numpy()

@@ -40,11 +40,11 @@ def test_decode_steps_invert_the_offsets_of_explain_gt():
 
 def test_matching_stats_for_k_and_size():
     gts = np.array([[100.0, 200, 40, 20, 20], [102.0, 202, 40, 20, 22], [250.0, 50, 30, 15, -80]])
-    stats, m, config = matching_stats(gts, (10, 10), 54, 6)
+    stats, m, config = matching_stats(gts, (10, 10), 54, 6, 32)
     # the first two GTs share a cell and a bin: 2 positives, 598 negatives
     assert (stats.positives, stats.anchors, stats.hard_negatives) == (2, 600, 6)
     assert stats.ratio == pytest.approx(299)
-    stats4, _, config4 = matching_stats(gts, (10, 10), 40, 4)
+    stats4, _, config4 = matching_stats(gts, (10, 10), 40, 4, 32)
     assert stats4.anchors == 400 and config4.size == 40 and config4.k == 4
     # a stride-16 model's 20 x 20 grid, cells of 16 px: the first two GTs still share one (column
     # ceil(100 / 16) = ceil(102 / 16) = 7, row ceil(200 / 16) = ceil(202 / 16) = 13, 0-based cell

@@ -8,20 +8,25 @@ first rule that holds names it:
    or there is no prediction at all.
 2. ``ANGLE``: some GT overlaps it enough (Jaccard > the metric's threshold); the angle is
    off (else the image would pass).
-3. ``SIZE_OFFSET``: some GT has the right angle (< the angle threshold) and is *within
+3. ``MISSING_LABEL``: it lies on the jaw line of two GTs, between them: slid along either's jaw
+   direction (``geometry``'s ``v``) onto its centre it would pass against it, and it sits on
+   opposite sides of the two, each within ``NEAR_LABELS_PX``. Cornell labels a few positions
+   on an edge that a gripper can take anywhere along, and such a top-1 is a grasp on that edge
+   between two labelled ones (issue 12: the model card counts them in the cross-validation).
+4. ``SIZE_OFFSET``: some GT has the right angle (< the angle threshold) and is *within
    reach* -- the two rectangles' circumscribed circles meet, so they could overlap (the test
    ``geometry.jaccard`` uses to skip pairs) -- but the Jaccard is too low. The text says how,
    against the nearest-angle GT of highest Jaccard: moved onto that GT's centre the top-1
    would pass ("shifted"), or it would still not, being smaller ("too small") or larger
    ("too large") than the GT.
-4. ``MISSING_LABEL``: confident (score >= ``CONFIDENT_SCORE``) and on the labelled object
-   (centre within ``NEAR_LABELS_PX`` of a GT centre), yet none of rules 2-3 holds: a grasp
+5. ``MISSING_LABEL``: confident (score >= ``CONFIDENT_SCORE``) and on the labelled object
+   (centre within ``NEAR_LABELS_PX`` of a GT centre), yet none of rules 2-4 holds: a grasp
    unlike every label, often a good one nobody labelled (the paper's Fig. 5), which is what
    the review queue offers.
-5. ``ANGLE``: some GT is within reach, every such GT at another angle.
-6. ``OFF_OBJECT``: no GT within reach, and not a confident grasp near the labels.
+6. ``ANGLE``: some GT is within reach, every such GT at another angle.
+7. ``OFF_OBJECT``: no GT within reach, and not a confident grasp near the labels.
 
-An image without GTs fails by the metric; rule 6 names it.
+An image without GTs fails by the metric; rule 7 names it.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from grasp_viz.geometry import jaccard
-from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, Overlap
+from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, Overlap, is_correct
 
 ANGLE = "angle"
 SIZE_OFFSET = "size/offset"
@@ -83,6 +88,11 @@ def failure_cause(top1, score: float, inside: bool, gts, overlap: Overlap,
     if (j > jaccard_threshold).any():
         g = int(np.argmax(np.where(j > jaccard_threshold, -a, -np.inf)))
         return Cause(ANGLE, g, f"angle: overlaps GT {g} (Jaccard {j[g]:.2f}) but {a[g]:.0f}° off")
+    between = _between_labels(top1, gts, jaccard_threshold, angle_threshold)
+    if between is not None:
+        (g, along_g), (k, along_k) = between
+        return Cause(MISSING_LABEL, g, f"likely missing label: between GT {g} and GT {k} on their jaw line "
+                     f"({along_g:.0f} and {along_k:.0f} px along it), matching neither")
     fits = (a < angle_threshold) & (distance < reach)  # (G,) right angle, within reach
     if fits.any():
         g = int(np.lexsort((distance, -j, ~fits))[0])  # fitting first, highest Jaccard, nearest
@@ -98,6 +108,30 @@ def failure_cause(top1, score: float, inside: bool, gts, overlap: Overlap,
         return Cause(OFF_OBJECT, None, "off-object: the image has no GT")
     g = int(np.argmin(distance))
     return Cause(OFF_OBJECT, g, f"off-object: overlaps no GT (nearest, GT {g}, {distance[g]:.0f} px away)")
+
+
+def _between_labels(top1: np.ndarray, gts: np.ndarray, jaccard_threshold: float,
+                    angle_threshold: float) -> tuple[tuple[int, float], tuple[int, float]] | None:
+    """Rule 3: the nearest GT on each side of the top-1 along the jaw among those it passes
+    against once slid along their jaw onto their centre, as ``((g, px), (k, px))``, ``g < k``,
+    px the distance slid; ``None`` when one side has none."""
+    t = np.deg2rad(gts[:, 4])
+    jaw = np.stack([np.sin(t), np.cos(t)], axis=1)  # (G, 2): each GT's v (geometry's convention)
+    # v and -v are one line: orient every GT's v like the top-1's, so that the sides agree
+    # between GTs at -89 and 89 deg, whose v point opposite ways.
+    own = np.array([np.sin(np.deg2rad(top1[4])), np.cos(np.deg2rad(top1[4]))])
+    jaw *= np.where(jaw @ own < 0, -1.0, 1.0)[:, None]
+    along = ((top1[:2] - gts[:, :2]) * jaw).sum(axis=1)  # (G,) signed px from each GT's centre
+    slid = np.repeat(top1[None], len(gts), axis=0)
+    slid[:, :2] -= along[:, None] * jaw
+    onto = np.array([is_correct(s, g, jaccard_threshold, angle_threshold)[0] for s, g in zip(slid, gts)],
+                    dtype=bool).reshape(-1)
+    onto &= np.abs(along) <= NEAR_LABELS_PX
+    sides = [np.flatnonzero(onto & side) for side in (along > 0, along < 0)]
+    if not all(len(side) for side in sides):
+        return None
+    g, k = sorted(int(side[np.argmin(np.abs(along[side]))]) for side in sides)
+    return (g, abs(along[g])), (k, abs(along[k]))
 
 
 def _size_or_offset(top1: np.ndarray, gt: np.ndarray, g: int, j: float, distance: float,

@@ -62,6 +62,27 @@ def test_a_confident_grasp_near_the_labels_is_a_likely_missing_label():
     assert cause(turned, score=0.5, confident=0.4).kind == MISSING_LABEL
 
 
+def test_between_two_labels_on_their_jaw_line_is_a_likely_missing_label():
+    # Two GTs 40 px apart along their jaw (y, at theta 0); the top-1 halfway overlaps neither
+    # (y 110-130 against 90-110 and 130-150) but slid 20 px along the jaw onto either it is that
+    # GT: a grasp between two labelled ones on one edge, whatever its score.
+    gts = np.array([[100.0, 100, 40, 20, 0], [100, 140, 40, 20, 0]])
+    assert cause(np.array([100.0, 120, 40, 20, 0]), gts, score=0.1) == Cause(
+        MISSING_LABEL, 0, "likely missing label: between GT 0 and GT 1 on their jaw line (20 and 20 px along it), "
+        "matching neither")
+    # Past GT 1, both labels on one side: shifted, as before.
+    assert cause(np.array([100.0, 160, 40, 20, 0]), gts).text == "size/offset: shifted 20 px off GT 1, Jaccard 0.00"
+    # 30 px across the line: slid along the jaw it still misses both by 30 px.
+    assert cause(np.array([130.0, 120, 40, 20, 0]), gts).kind == SIZE_OFFSET
+    # The jaw directions of GTs at -89 and 89 deg point opposite ways, (-1, 0) and (1, 0): the
+    # grasps are 2 deg apart, and the top-1 between them along x is between them.
+    turned = np.array([[100.0, 100, 40, 20, -89], [140, 100, 40, 20, 89]])
+    assert cause(np.array([120.0, 100, 40, 20, 90]), turned).kind == MISSING_LABEL
+    # Beyond NEAR_LABELS_PX along the line from a label it is not on the labelled object.
+    far = np.array([[100.0, 100, 40, 20, 0], [100, 220, 40, 20, 0]])
+    assert cause(np.array([100.0, 160, 40, 20, 0]), far).kind == OFF_OBJECT
+
+
 def test_off_object_when_no_gt_is_within_reach():
     # 48 px below, 20 x 10: out of reach (22.4 + 11.2 = 33.5 px) but within the 50 px of the
     # labels: confident, a missing label; not confident, off the object. 283 px away: off.

@@ -17,8 +17,8 @@ first rule that holds names it:
    reach* -- the two rectangles' circumscribed circles meet, so they could overlap (the test
    ``geometry.jaccard`` uses to skip pairs) -- but the Jaccard is too low. The text says how,
    against the nearest-angle GT of highest Jaccard: moved onto that GT's centre the top-1
-   would pass ("shifted"), or it would still not, being smaller ("too small") or larger
-   ("too large") than the GT.
+   would pass ("shifted", with how far along the GT's jaw and along its opening), or it would
+   still not, being smaller ("too small") or larger ("too large") than the GT.
 5. ``MISSING_LABEL``: confident (score >= ``CONFIDENT_SCORE``) and on the labelled object
    (centre within ``NEAR_LABELS_PX`` of a GT centre), yet none of rules 2-4 holds: a grasp
    unlike every label, often a good one nobody labelled (the paper's Fig. 5), which is what
@@ -110,17 +110,22 @@ def failure_cause(top1, score: float, inside: bool, gts, overlap: Overlap,
     return Cause(OFF_OBJECT, g, f"off-object: overlaps no GT (nearest, GT {g}, {distance[g]:.0f} px away)")
 
 
+def _axes(top1: np.ndarray, gts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(G, 2)`` each GT's jaw direction ``v`` and opening direction ``u`` (``geometry``'s
+    convention), ``v`` oriented like the top-1's own: ``v`` and ``-v`` are one line, and GTs at
+    -89 and 89 deg, whose ``v`` point opposite ways, must agree on which side is which."""
+    t = np.deg2rad(gts[:, 4])
+    jaw, opening = np.stack([np.sin(t), np.cos(t)], axis=1), np.stack([np.cos(t), -np.sin(t)], axis=1)
+    own = np.array([np.sin(np.deg2rad(top1[4])), np.cos(np.deg2rad(top1[4]))])
+    return jaw * np.where(jaw @ own < 0, -1.0, 1.0)[:, None], opening
+
+
 def _between_labels(top1: np.ndarray, gts: np.ndarray, jaccard_threshold: float,
                     angle_threshold: float) -> tuple[tuple[int, float], tuple[int, float]] | None:
     """Rule 3: the nearest GT on each side of the top-1 along the jaw among those it passes
     against once slid along their jaw onto their centre, as ``((g, px), (k, px))``, ``g < k``,
     px the distance slid; ``None`` when one side has none."""
-    t = np.deg2rad(gts[:, 4])
-    jaw = np.stack([np.sin(t), np.cos(t)], axis=1)  # (G, 2): each GT's v (geometry's convention)
-    # v and -v are one line: orient every GT's v like the top-1's, so that the sides agree
-    # between GTs at -89 and 89 deg, whose v point opposite ways.
-    own = np.array([np.sin(np.deg2rad(top1[4])), np.cos(np.deg2rad(top1[4]))])
-    jaw *= np.where(jaw @ own < 0, -1.0, 1.0)[:, None]
+    jaw, _ = _axes(top1, gts)
     along = ((top1[:2] - gts[:, :2]) * jaw).sum(axis=1)  # (G,) signed px from each GT's centre
     slid = np.repeat(top1[None], len(gts), axis=0)
     slid[:, :2] -= along[:, None] * jaw
@@ -140,7 +145,9 @@ def _size_or_offset(top1: np.ndarray, gt: np.ndarray, g: int, j: float, distance
     moved = np.array([*gt[:2], *top1[2:]])
     ratio = top1[2] * top1[3] / (gt[2] * gt[3])
     if jaccard(moved[None], gt[None])[0, 0] > jaccard_threshold:
-        how = f"shifted {distance:.0f} px off GT {g}"
+        jaw, opening = (axis[0] for axis in _axes(top1, gt[None]))
+        along, across = (abs((top1[:2] - gt[:2]) @ axis) for axis in (jaw, opening))
+        how = f"shifted {distance:.0f} px off GT {g} ({along:.0f} along its jaw, {across:.0f} along its opening)"
     else:
         how = f"too {'small' if ratio < 1 else 'large'} ({ratio:.2f}× the area of GT {g})"
     return f"size/offset: {how}, Jaccard {j:.2f}"

@@ -41,14 +41,27 @@ def test_size_offset_too_small_too_large_shifted():
     assert cause(np.array([100.0, 100, 80, 40, 0])) == Cause(
         SIZE_OFFSET, 0, "size/offset: too large (4.00× the area of GT 0), Jaccard 0.25")
     assert cause(np.array([130.0, 100, 40, 20, 0])) == Cause(
-        SIZE_OFFSET, 0, "size/offset: shifted 30 px off GT 0, Jaccard 0.14")
+        SIZE_OFFSET, 0, "size/offset: shifted 30 px off GT 0 (0 along its jaw, 30 along its opening), Jaccard 0.14")
+
+
+def test_shifted_says_how_far_along_the_jaw_and_along_the_opening():
+    # 12 px along the opening (x), 16 along the jaw (y): 20 px; overlap 28 x 4 = 112 of a union
+    # of 1600 - 112, Jaccard 0.075.
+    assert cause(np.array([112.0, 116, 40, 20, 0])).text == (
+        "size/offset: shifted 20 px off GT 0 (16 along its jaw, 12 along its opening), Jaccard 0.08")
+    # Turned 90 deg the jaw is along x (geometry's v = (1, 0)): the same offsets swap, and the
+    # overlap is 8 x 24 = 192 of 1600 - 192, Jaccard 0.136.
+    turned = np.array([[100.0, 100, 40, 20, -90]])
+    assert cause(np.array([112.0, 116, 40, 20, -90]), turned).text == (
+        "size/offset: shifted 20 px off GT 0 (12 along its jaw, 16 along its opening), Jaccard 0.14")
 
 
 def test_size_offset_names_the_fitting_gt_of_highest_jaccard():
     # All three have the right angle; GT 0 is 200 px away, out of reach; GT 1 (Jaccard 1/7)
     # and GT 2 (Jaccard 0, 40 px away, within reach 44.7) fit: GT 1 is named.
     gts = np.array([[300.0, 100, 40, 20, 0], [130, 100, 40, 20, 0], [100, 140, 40, 20, 0]])
-    assert cause(np.array([100.0, 100, 40, 20, 0]), gts).text == "size/offset: shifted 30 px off GT 1, Jaccard 0.14"
+    assert cause(np.array([100.0, 100, 40, 20, 0]), gts).text == (
+        "size/offset: shifted 30 px off GT 1 (0 along its jaw, 30 along its opening), Jaccard 0.14")
 
 
 def test_a_confident_grasp_near_the_labels_is_a_likely_missing_label():
@@ -71,7 +84,8 @@ def test_between_two_labels_on_their_jaw_line_is_a_likely_missing_label():
         MISSING_LABEL, 0, "likely missing label: between GT 0 and GT 1 on their jaw line (20 and 20 px along it), "
         "matching neither")
     # Past GT 1, both labels on one side: shifted, as before.
-    assert cause(np.array([100.0, 160, 40, 20, 0]), gts).text == "size/offset: shifted 20 px off GT 1, Jaccard 0.00"
+    assert cause(np.array([100.0, 160, 40, 20, 0]), gts).text == (
+        "size/offset: shifted 20 px off GT 1 (20 along its jaw, 0 along its opening), Jaccard 0.00")
     # 30 px across the line: slid along the jaw it still misses both by 30 px.
     assert cause(np.array([130.0, 120, 40, 20, 0]), gts).kind == SIZE_OFFSET
     # The jaw directions of GTs at -89 and 89 deg point opposite ways, (-1, 0) and (1, 0): the

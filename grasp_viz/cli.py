@@ -299,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--target-std", type=float, nargs=5, metavar="S",
                        help="divide the offsets' residuals by these in the smooth-L1 (tx ty tw th t_theta; the "
                        "co-author's code: 0.1 0.1 0.2 0.2 0.1 with --reg-weight 2; the paper: none)")
+        p.add_argument("--nearby-radius", type=float, metavar="PX",
+                       help="a positive regresses onto the nearest of the GTs of its angle bin within PX of its "
+                       "centre, not only onto its matched GT (not the paper's; 0: off)")
         p.add_argument("--anchor-offset", type=float, metavar="DEG",
                        help="turn the anchor angles (90/k puts 0 and 90 deg at bin centres; the paper: 0)")
         p.add_argument("--max-shift", type=float, help="augmentation: crop shift in px (paper: 50)")

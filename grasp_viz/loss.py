@@ -27,6 +27,19 @@ IoU-aware scores do (Varifocal Loss, Zhang et al. 2021; Quality Focal Loss, Li e
 without their focal weights). The paper ranks by a score that knows nothing of the box it
 ranks; on Cornell most top-1 failures are boxes 10-25 px beside a GT with Jaccard below 25 %.
 
+Optionally (``nearby``; not the paper's) a positive regresses onto the nearest, in the loss, of
+the GTs of its angle bin whose centres lie within a radius of its own (``nearby_targets``; its
+matched GT is always one of them):
+
+    L_reg,i = min_{g in near(i)} smoothL1(t_i - t*_{i,g})
+
+Cornell labels several parallel grasps along one edge, often on both sides of a cell's centre
+(the two lenses of a pair of glasses, the bridge between them). The paper's anchor takes the
+GT nearest its centre, which flips from one to the other as the augmentation shifts the image,
+and a regression trained on both settles between them, where nobody labelled a grasp
+(``causes``: "between two labels", model/README.md). With the minimum the anchor commits to
+one labelled grasp, as multiple-choice learning does (Guzman-Rivera et al. 2012).
+
 Optionally (``std``; the co-author's code, not the paper's text) the offsets' residuals are divided
 by per-term standard deviations before the smooth-L1, as Faster R-CNN's
 ``BBOX_NORMALIZE_STDS`` (0.1, 0.1, 0.2, 0.2 and 0.2 on his t_theta, which is in units of 90/k:
@@ -45,7 +58,7 @@ import torch.nn.functional as F
 
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.coder import decode, encode
-from grasp_viz.geometry import jaccard
+from grasp_viz.geometry import angle_difference, jaccard
 from grasp_viz.matching import UNMATCHED, match
 from grasp_viz.metric import is_correct
 
@@ -74,6 +87,36 @@ def targets(gts: list[torch.Tensor], grid: tuple[int, int], config: AnchorConfig
         all_matches.append(m)
         all_deltas.append(deltas)
     return torch.stack(all_matches), torch.stack(all_deltas)
+
+
+def nearby_targets(gts: list[torch.Tensor], matches: torch.Tensor, grid: tuple[int, int], config: AnchorConfig,
+                   radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every positive anchor's regression targets for the minimum of the module docstring: the
+    GTs of its image within 90/k deg of its angle (its bin, borders included) whose centres are
+    within ``radius`` px of its centre, and its matched GT.
+
+    Args:
+        gts: B tensors ``(G_b, 5)``; matches: ``(B, A)`` from ``targets``.
+    Returns:
+        ``index (M,)`` int64 into the flattened ``(B * A)`` anchors, one entry per (positive, GT)
+        pair, every positive at least once; ``deltas (M, 5)`` the pair's offsets (``encode``).
+    """
+    anchors = config.anchors(grid)  # (A, 5)
+    indices, deltas = [], []
+    for b, g in enumerate(gts):
+        g = torch.as_tensor(g, dtype=torch.float32).reshape(-1, 5)
+        pos = torch.nonzero(matches[b] != UNMATCHED).squeeze(1)  # (P,)
+        if len(pos) == 0:
+            continue
+        a = anchors[pos]  # (P, 5)
+        near = (torch.cdist(a[:, :2], g[:, :2]) <= radius) & (angle_difference(a[:, 4:5], g[None, :, 4]) <= 90.0 / config.k)
+        near[torch.arange(len(pos)), matches[b, pos]] = True  # (P, G)
+        p, gt = torch.nonzero(near, as_tuple=True)
+        indices.append(b * len(anchors) + pos[p])
+        deltas.append(encode(a[p], g[gt], config.k))
+    if not indices:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0, 5)
+    return torch.cat(indices), torch.cat(deltas)
 
 
 def hard_negatives(score: torch.Tensor, positive: torch.Tensor, ratio: int = NEG_POS_RATIO,
@@ -157,7 +200,8 @@ def rank_loss(score: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
 def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
               ignore: torch.Tensor | None = None, rank_weight: float = 0.0,
               quality: torch.Tensor | None = None, alpha: float = ALPHA,
-              std: tuple[float, ...] | None = None) -> dict[str, torch.Tensor]:
+              std: tuple[float, ...] | None = None,
+              nearby: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """Eq. (3)-(5) on the network's raw outputs.
 
     Args:
@@ -169,6 +213,8 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
             the paper's.
         alpha: weight of the regression term (the paper's 10).
         std: 5 divisors of the offsets' residuals (the module docstring); ``None``: 1, the paper's.
+        nearby: ``nearby_targets``'s ``(index, deltas)``: each positive regresses onto the nearest
+            of its targets there; ``None``: onto ``target_deltas``, the paper's.
     Returns:
         ``{"loss", "cls", "reg", "rank"}`` scalars (``loss = cls + alpha * reg + rank_weight * rank``)
         and ``"positives"``. With no positive in the batch the loss is 0 (finite), as no
@@ -188,7 +234,13 @@ def fcgn_loss(outputs: dict, matches: torch.Tensor, target_deltas: torch.Tensor,
     n = positive.sum().clamp(min=1).float()
     cls = ce[positive | negative].sum() / n
     scale = 1.0 if std is None else deltas.new_tensor(std)  # (5,)
-    reg = F.smooth_l1_loss(deltas[positive] / scale, target_deltas[positive] / scale, beta=1.0, reduction="sum") / n
+    if nearby is None:
+        reg = F.smooth_l1_loss(deltas[positive] / scale, target_deltas[positive] / scale, beta=1.0, reduction="sum") / n
+    else:
+        index, near = (t.to(deltas.device) for t in nearby)
+        pair = F.smooth_l1_loss(deltas.flatten(0, 1)[index] / scale, near / scale, beta=1.0, reduction="none").sum(1)
+        best = pair.new_zeros(positive.numel()).scatter_reduce(0, index, pair, "amin", include_self=False)  # (B * A,)
+        reg = best.sum() / n  # 0 where there is no pair: at the negatives
     ignored = torch.zeros(()) if ignore is None else ignore.sum()
     rank = rank_loss(logits[..., 1] - logits[..., 0], positive) if rank_weight else torch.zeros(())
     return {"loss": cls + alpha * reg + rank_weight * rank, "cls": cls, "reg": reg, "rank": rank,

@@ -39,7 +39,7 @@ from grasp_viz.data import GraspDataset, collate, cornell_items, image_hash
 from grasp_viz.detector import Detector, checkpoint_dict, load_weights, nonfinite, read_checkpoint, resolve_device
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.labels import LabelStore
-from grasp_viz.loss import ALPHA, NEG_POS_RATIO, box_quality, fcgn_loss, hard_negatives, not_wrong, targets
+from grasp_viz.loss import ALPHA, NEG_POS_RATIO, box_quality, fcgn_loss, hard_negatives, nearby_targets, not_wrong, targets
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN, load_imagenet
 from grasp_viz.paths import DEMO_ROOT
@@ -97,6 +97,9 @@ class TrainConfig:
     # un-normalised offsets). The co-author's code: reg_weight 2, target_std (0.1, 0.1, 0.2, 0.2, 0.1).
     reg_weight: float = ALPHA
     target_std: tuple[float, float, float, float, float] | None = None
+    # px: a positive regresses onto the nearest of the GTs of its bin within this radius of its
+    # centre (loss.nearby_targets), not only onto its matched GT; 0: the paper's.
+    nearby_radius: float = 0.0
     max_shift: float = MAX_SHIFT  # augmentation: crop shift in px on each axis (Sec. V-A: 50)
     max_angle: float = MAX_ANGLE  # augmentation: rotation in degrees (Sec. V-A: 15)
     iterations: int = 2000
@@ -234,6 +237,8 @@ def train(cfg: TrainConfig) -> Path:
     for name in ("iterations", "batch_size", "eval_every"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, not {getattr(cfg, name)}")
+    if not cfg.nearby_radius >= 0:
+        raise ValueError(f"--nearby-radius must be 0 or more px, not {cfg.nearby_radius}")
     if not cfg.reg_weight >= 0 or cfg.target_std is not None and (
             len(cfg.target_std) != 5 or not all(0 < s < float("inf") for s in cfg.target_std)):
         raise ValueError(f"--reg-weight must be 0 or more and --target-std 5 positive numbers, not "
@@ -367,7 +372,9 @@ def train(cfg: TrainConfig) -> Path:
             score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
             ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
         quality = box_quality(outputs, gts, matches, anchors) if cfg.quality_target else None
-        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss, quality, cfg.reg_weight, cfg.target_std)
+        nearby = nearby_targets(gts, matches.cpu(), outputs["grid"], anchors, cfg.nearby_radius) if cfg.nearby_radius else None
+        losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss, quality, cfg.reg_weight, cfg.target_std,
+                           nearby)
         if not all_agree(torch.isfinite(losses["loss"]), world):  # stop before the step spreads it into every weight
             raise diverged(step + 1, f"the loss is {losses['loss'].item()}, not finite")
         optimizer.zero_grad(set_to_none=True)

@@ -5,8 +5,8 @@ import torch
 import torch.nn.functional as F
 
 from grasp_viz.anchors import AnchorConfig
-from grasp_viz.coder import decode
-from grasp_viz.loss import ALPHA, fcgn_loss, hard_negatives, targets
+from grasp_viz.coder import decode, encode
+from grasp_viz.loss import ALPHA, fcgn_loss, hard_negatives, nearby_targets, targets
 from grasp_viz.matching import UNMATCHED
 
 CONFIG = AnchorConfig()
@@ -206,3 +206,48 @@ def test_normalised_targets_by_hand():
     assert code["loss"].item() == pytest.approx(4 * math.log(2) + 2 * 2.625)
     assert paper["reg"].item() == pytest.approx(0.04625)
     assert code["cls"].item() == pytest.approx(paper["cls"].item())
+
+
+# Three GTs by hand on the 10 x 10 grid: a and c in cell (row 2, col 3), whose anchors sit at
+# (112, 80); b below, in row 3 (anchors at (112, 112)). a and b at 15 deg (the 15 deg anchor,
+# index 2), c at 50 (the 45 deg anchor, index 1). a's anchor 140 has b 20 px away in its bin;
+# b's anchor 200 has a 27 px away; c's anchor 139 has a 5 px away, but 35 deg off its 45.
+NEARBY = torch.tensor([[112.0, 85, 40, 20, 15], [112, 100, 40, 20, 15], [112, 75, 40, 20, 50]])
+
+
+def test_nearby_targets_are_the_gts_of_the_bin_within_the_radius():
+    matches, _ = targets([NEARBY], (10, 10), CONFIG)
+    assert {int(a): int(matches[0, a]) for a in torch.nonzero(matches[0] != UNMATCHED)} == {140: 0, 200: 1, 139: 2}
+    index, deltas = nearby_targets([NEARBY], matches, (10, 10), CONFIG, radius=24.0)
+    back = decode(CONFIG.anchors((10, 10))[index], deltas, CONFIG.k)
+    pairs = {(int(a), tuple(round(v, 3) for v in g.tolist())) for a, g in zip(index, back)}
+    assert pairs == {(140, tuple(NEARBY[0].tolist())), (140, tuple(NEARBY[1].tolist())),
+                     (200, tuple(NEARBY[1].tolist())), (139, tuple(NEARBY[2].tolist()))}
+    # 30 px takes a into b's anchor (27 px) too; 10 px leaves every anchor its own GT alone.
+    index, _ = nearby_targets([NEARBY], matches, (10, 10), CONFIG, radius=30.0)
+    assert sorted(index.tolist()) == [139, 140, 140, 200, 200]
+    index, _ = nearby_targets([NEARBY], matches, (10, 10), CONFIG, radius=10.0)
+    assert sorted(index.tolist()) == [139, 140, 200]
+    # A second image offsets the flat index by the anchors of one image.
+    matches2, _ = targets([torch.zeros((0, 5)), NEARBY], (10, 10), CONFIG)
+    index, _ = nearby_targets([torch.zeros((0, 5)), NEARBY], matches2, (10, 10), CONFIG, radius=24.0)
+    assert sorted(index.tolist()) == [600 + 139, 600 + 140, 600 + 140, 600 + 200]
+
+
+def test_a_positive_regresses_onto_the_nearest_of_its_nearby_targets():
+    anchors = CONFIG.anchors((10, 10))
+    matches, target = targets([NEARBY], (10, 10), CONFIG)
+    nearby = nearby_targets([NEARBY], matches, (10, 10), CONFIG, radius=24.0)
+    deltas = torch.zeros(1, 600, 5)
+    deltas[0, 140] = encode(anchors[140], NEARBY[1], CONFIG.k)  # anchor 140 predicts b exactly
+    deltas.requires_grad_(True)
+    outputs = {"logits": torch.zeros(1, 600, 2), "deltas": deltas}
+    per = {a: F.smooth_l1_loss(deltas[0, a].detach(), target[0, a], reduction="sum").item() for a in (139, 140, 200)}
+    assert per[140] > 0  # against its own match, a, it is off
+    paper = fcgn_loss(outputs, matches, target)
+    near = fcgn_loss(outputs, matches, target, nearby=nearby)
+    assert paper["reg"].item() == pytest.approx((per[139] + per[140] + per[200]) / 3)
+    assert near["reg"].item() == pytest.approx((per[139] + per[200]) / 3)  # b costs it nothing
+    near["loss"].backward()
+    assert deltas.grad[0, 140].abs().max().item() == 0.0  # already on b: nothing pulls it to a
+    assert deltas.grad[0, 139].abs().max().item() > 0.0

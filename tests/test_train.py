@@ -427,6 +427,24 @@ def test_the_regression_form_is_wired_into_training(tmp_path):
         train(TrainConfig(iterations=1, pretrained=None, target_std=(0.1, 0.1, 0.2, 0.2, 0.0), out=tmp_path / "bad"))
 
 
+def test_nearby_targets_are_wired_into_training(tmp_path):
+    from grasp_viz.cli import main
+
+    histories = {}
+    for name, flags in (("paper", []), ("nearby", ["--nearby-radius", "32"])):
+        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+                     "--val-fraction", "0", "--no-progress", *flags, "--out", str(tmp_path / name)]) == 0
+        last = torch.load(tmp_path / name / "last.pt", weights_only=True)
+        histories[name] = last["history"]
+    assert last["config"]["nearby_radius"] == 32.0
+    # step 1: the same weights and batch. The demo labels lie 14 px apart along their parts, so
+    # some positives have another GT of their bin within 32 px: the minimum over them is lower.
+    paper, nearby = histories["paper"][0], histories["nearby"][0]
+    assert nearby["cls"] == pytest.approx(paper["cls"]) and nearby["reg"] < 0.99 * paper["reg"]
+    with pytest.raises(ValueError, match="--nearby-radius must be 0 or more px"):
+        train(TrainConfig(iterations=1, pretrained=None, nearby_radius=-1.0, out=tmp_path / "bad"))
+
+
 def test_output_stride_16_trains_loads_and_fine_tunes_from_stride_32(tmp_path):
     from grasp_viz.cli import main
 

@@ -33,12 +33,13 @@ matched GT is always one of them):
 
     L_reg,i = min_{g in near(i)} smoothL1(t_i - t*_{i,g})
 
-Cornell labels several parallel grasps along one edge, often on both sides of a cell's centre
-(the two lenses of a pair of glasses, the bridge between them). The paper's anchor takes the
-GT nearest its centre, which flips from one to the other as the augmentation shifts the image,
-and a regression trained on both settles between them, where nobody labelled a grasp
-(``causes``: "between two labels", model/README.md). With the minimum the anchor commits to
-one labelled grasp, as multiple-choice learning does (Guzman-Rivera et al. 2012).
+Why try it: Cornell labels several parallel grasps along one edge, often on both sides of a
+cell's centre (the two lenses of a pair of glasses, the bridge between them). ``matching.match``
+gives an anchor the GT nearest its centre, which flips from one to the other as the
+augmentation shifts the image; a regression trained on both can settle between them, where
+nobody labelled a grasp (``causes``' "between two labels": a quarter of the cross-validation's
+failures, model/README.md). With the minimum the anchor may commit to one labelled grasp, as
+in multiple-choice learning (Guzman-Rivera et al. 2012).
 
 Optionally (``std``; the co-author's code, not the paper's text) the offsets' residuals are divided
 by per-term standard deviations before the smooth-L1, as Faster R-CNN's

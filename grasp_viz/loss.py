@@ -39,7 +39,8 @@ gives an anchor the GT nearest its centre, which flips from one to the other as 
 augmentation shifts the image; a regression trained on both can settle between them, where
 nobody labelled a grasp (``causes``' "between two labels": a quarter of the cross-validation's
 failures, model/README.md). With the minimum the anchor may commit to one labelled grasp, as
-in multiple-choice learning (Guzman-Rivera et al. 2012).
+in multiple-choice learning (Guzman-Rivera et al. 2012). Measured as a fine-tune on folder 01
+it raised the network's own top-1, not the re-ranked one, and not on those failures.
 
 Optionally (``std``; the co-author's code, not the paper's text) the offsets' residuals are divided
 by per-term standard deviations before the smooth-L1, as Faster R-CNN's

@@ -35,8 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grasp_viz.geometry import jaccard
-from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, Overlap, is_correct
+from grasp_viz.geometry import angle_difference, jaccard
+from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, Overlap
 
 ANGLE = "angle"
 SIZE_OFFSET = "size/offset"
@@ -129,9 +129,10 @@ def _between_labels(top1: np.ndarray, gts: np.ndarray, jaccard_threshold: float,
     along = ((top1[:2] - gts[:, :2]) * jaw).sum(axis=1)  # (G,) signed px from each GT's centre
     slid = np.repeat(top1[None], len(gts), axis=0)
     slid[:, :2] -= along[:, None] * jaw
-    onto = np.array([is_correct(s, g, jaccard_threshold, angle_threshold)[0] for s, g in zip(slid, gts)],
-                    dtype=bool).reshape(-1)
-    onto &= np.abs(along) <= NEAR_LABELS_PX
+    pair = np.eye(len(gts), dtype=bool)  # each slid copy against its own GT only
+    onto = ((jaccard(slid, gts, pair).diagonal() > jaccard_threshold)
+            & (angle_difference(slid[:, 4], gts[:, 4]) < angle_threshold)  # the metric's test, as metric.Overlap
+            & (np.abs(along) <= NEAR_LABELS_PX))
     sides = [np.flatnonzero(onto & side) for side in (along > 0, along < 0)]
     if not all(len(side) for side in sides):
         return None

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grasp_viz.geometry import angle_difference, jaccard
+from grasp_viz.geometry import angle_difference, directions, jaccard
 from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, Overlap
 
 ANGLE = "angle"
@@ -111,12 +111,11 @@ def failure_cause(top1, score: float, inside: bool, gts, overlap: Overlap,
 
 
 def _axes(top1: np.ndarray, gts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(G, 2)`` each GT's jaw direction ``v`` and opening direction ``u`` (``geometry``'s
-    convention), ``v`` oriented like the top-1's own: ``v`` and ``-v`` are one line, and GTs at
+    """``(G, 2)`` each GT's jaw direction ``v`` and opening direction ``u``
+    (``geometry.directions``), ``v`` oriented like the top-1's own: ``v`` and ``-v`` are one line, and GTs at
     -89 and 89 deg, whose ``v`` point opposite ways, must agree on which side is which."""
-    t = np.deg2rad(gts[:, 4])
-    jaw, opening = np.stack([np.sin(t), np.cos(t)], axis=1), np.stack([np.cos(t), -np.sin(t)], axis=1)
-    own = np.array([np.sin(np.deg2rad(top1[4])), np.cos(np.deg2rad(top1[4]))])
+    opening, jaw = directions(gts)
+    own = directions(top1)[1]
     return jaw * np.where(jaw @ own < 0, -1.0, 1.0)[:, None], opening
 
 

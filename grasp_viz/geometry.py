@@ -67,6 +67,22 @@ def grasps_to_corners(grasps):
     return xp.stack([xs, ys], -1)
 
 
+def directions(grasps):
+    """Each grasp's opening direction ``u = (cos t, -sin t)`` and jaw direction ``v = (sin t,
+    cos t)``, unit vectors of the convention above. Worked example: ``theta = 90`` opens along
+    ``u = (0, -1)`` (up on screen) with jaws along ``v = (1, 0)``.
+
+    Args:
+        grasps: ``(..., 5)``.
+    Returns:
+        ``u`` and ``v``, ``(..., 2)`` each.
+    """
+    xp = array_module(grasps)
+    t = xp.deg2rad(grasps[..., 4])
+    c, s = xp.cos(t), xp.sin(t)
+    return xp.stack([c, -s], -1), xp.stack([s, c], -1)
+
+
 def half_extents(grasps):
     """Half the width and height of each grasp's axis-aligned bounding box: its corners
     (``grasps_to_corners``) span ``x +- ex`` and ``y +- ey``, without working them out.

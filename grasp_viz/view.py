@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from grasp_viz.geometry import contains, grasp_from_opening, jaccard
+from grasp_viz.geometry import contains, directions, grasp_from_opening, jaccard
 from grasp_viz.matching import UNMATCHED
 from grasp_viz.metric import ANGLE_THRESHOLD, JACCARD_THRESHOLD, TABLE_I_JACCARDS, images_correct, is_correct
 from grasp_viz.causes import CAUSES, cause_counts
@@ -365,9 +365,8 @@ HANDLES = ("p0", "p1", "centre", "jaw")  # drag handles of a selected label
 def handle_points(grasp: np.ndarray) -> dict[str, np.ndarray]:
     """Where a label's handles sit: both jaws (the opening's ends), the centre, and the middle
     of a jaw edge (for the jaw size h)."""
-    x, y, w, h, theta = grasp
-    t = np.deg2rad(theta)
-    u, v, c = np.array([np.cos(t), -np.sin(t)]), np.array([np.sin(t), np.cos(t)]), np.array([x, y])
+    x, y, w, h, _ = grasp
+    (u, v), c = directions(np.asarray(grasp, float)), np.array([x, y])
     return {"p0": c - w / 2 * u, "p1": c + w / 2 * u, "centre": c, "jaw": c + h / 2 * v}
 
 
@@ -382,6 +381,5 @@ def edit_grasp(grasp: np.ndarray, handle: str, point) -> np.ndarray:
         return grasp_from_opening(ends["p0"], point, grasp[3])
     if handle == "centre":
         return np.array([*point, *grasp[2:]])
-    t = np.deg2rad(grasp[4])
-    h = 2 * abs(np.dot(point - grasp[:2], [np.sin(t), np.cos(t)]))
+    h = 2 * abs(np.dot(point - grasp[:2], directions(np.asarray(grasp, float))[1]))
     return np.array([*grasp[:3], max(h, 1.0), grasp[4]])

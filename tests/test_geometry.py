@@ -7,6 +7,7 @@ from grasp_viz.geometry import (
     contains,
     angle_difference,
     corners_to_grasps,
+    directions,
     grasps_to_corners,
     half_extents,
     intersection_areas,
@@ -326,3 +327,19 @@ def test_half_extents_by_hand_and_as_the_corners_span():
     np.testing.assert_allclose(grasps[:, :2] - reach, corners.min(axis=1), atol=1e-9)
     np.testing.assert_allclose(grasps[:, :2] + reach, corners.max(axis=1), atol=1e-9)
     assert torch.allclose(half_extents(torch.from_numpy(grasps)), torch.from_numpy(reach))
+
+
+def test_directions_are_the_corners_edges_over_their_lengths():
+    # The docstring's example: theta = 90 opens up the screen, jaws along x.
+    u, v = directions(np.array([0.0, 0, 10, 4, 90]))
+    np.testing.assert_allclose(u, [0, -1], atol=1e-12)
+    np.testing.assert_allclose(v, [1, 0], atol=1e-12)
+    rng = np.random.default_rng(0)
+    g = np.column_stack([rng.uniform(0, 640, 50), rng.uniform(0, 480, 50), rng.uniform(5, 80, 50),
+                         rng.uniform(5, 40, 50), rng.uniform(-90, 90, 50)])
+    corners = grasps_to_corners(g)
+    u, v = directions(g)
+    np.testing.assert_allclose(u * g[:, 2:3], corners[:, 1] - corners[:, 0], atol=1e-9)  # p0 -> p1: the opening
+    np.testing.assert_allclose(v * g[:, 3:4], corners[:, 2] - corners[:, 1], atol=1e-9)  # p1 -> p2: the jaw
+    tu, tv = directions(torch.as_tensor(g))
+    assert isinstance(tu, torch.Tensor) and torch.allclose(tv, torch.as_tensor(v))

@@ -365,6 +365,7 @@ def train(cfg: TrainConfig) -> Path:
             outputs = model(images.to(device).contiguous(memory_format=torch.channels_last))
         outputs = {key: value.float() if torch.is_tensor(value) else value for key, value in outputs.items()}
         matches, deltas = targets(gts, outputs["grid"], anchors, cfg.border_positives, cfg.cell_positives)  # the matching runs on the CPU
+        nearby = nearby_targets(gts, matches, outputs["grid"], anchors, cfg.nearby_radius) if cfg.nearby_radius else None
         matches, deltas = matches.to(device), deltas.to(device)
         ignore = None
         if cfg.ignore_correct:  # checked among the 2 x 3N hardest: where the mining looks
@@ -372,7 +373,6 @@ def train(cfg: TrainConfig) -> Path:
             score = (outputs["logits"][..., 1] - outputs["logits"][..., 0]).detach()
             ignore = not_wrong(outputs, gts, anchors, hard_negatives(score, positive, 2 * NEG_POS_RATIO))
         quality = box_quality(outputs, gts, matches, anchors) if cfg.quality_target else None
-        nearby = nearby_targets(gts, matches.cpu(), outputs["grid"], anchors, cfg.nearby_radius) if cfg.nearby_radius else None
         losses = fcgn_loss(outputs, matches, deltas, ignore, cfg.rank_loss, quality, cfg.reg_weight, cfg.target_std,
                            nearby)
         if not all_agree(torch.isfinite(losses["loss"]), world):  # stop before the step spreads it into every weight

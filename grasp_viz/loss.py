@@ -37,8 +37,8 @@ Why try it: Cornell labels several parallel grasps along one edge, often on both
 cell's centre (the two lenses of a pair of glasses, the bridge between them). ``matching.match``
 gives an anchor the GT nearest its centre, which flips from one to the other as the
 augmentation shifts the image; a regression trained on both can settle between them, where
-nobody labelled a grasp (``causes``' "between two labels": a quarter of the cross-validation's
-failures, model/README.md). With the minimum the anchor may commit to one labelled grasp, as
+nobody labelled a grasp (``causes``' "between two labels": 27 of 97 failures of three seed-2
+image-wise cross-validations, model/README.md). With the minimum the anchor may commit to one labelled grasp, as
 in multiple-choice learning (Guzman-Rivera et al. 2012). Measured as a fine-tune on folder 01
 it raised the network's own top-1, not the re-ranked one, and not on those failures.
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from grasp_viz.causes import CAUSES
 from grasp_viz.compare import sign_test
 from grasp_viz.cornell import atomic_write_text, open_cornell
 from grasp_viz.data import cornell_items, trained_count
@@ -189,6 +190,10 @@ def report(summary: dict) -> str:
                   f"  Table I  (angle < 30 deg), Jaccard >  {row(part, 'table_i_jaccard_at_30deg')}",
                   f"  Table II (Jaccard > 25 %), angle <    {row(part, 'table_ii_angle_at_25pct')}",
                   f"  a right grasp among the best          {row(part, 'top_k')}"]
+        if all("causes" in r for r in part["per_fold"]):  # (a fold scored by an older grasp-viz may lack them)
+            counts = {kind: sum(r["causes"].get(kind, 0) for r in part["per_fold"]) for kind in CAUSES}
+            lines.append(f"  failures by cause, folds summed ({sum(counts.values())}): "
+                         + ", ".join(f"{kind} {n}" for kind, n in counts.items()))
     fit = summary["last_step"]["fit"]
     lines.append(f"last step on its own training images: top-1 {100 * fit['mean']:.1f} ± {100 * fit['std']:.1f} "
                  f"(per fold {', '.join(f'{100 * f:.1f}' for f in fit['per_fold'])})")

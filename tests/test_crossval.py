@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from grasp_viz.causes import CAUSES
 from grasp_viz.cornell import open_cornell
 from grasp_viz.cli import main
 from grasp_viz.compare import sign_test
@@ -38,6 +39,11 @@ def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
     assert all(r["top_k"]["1"] == r["accuracy"] for r in summary["per_fold"])
     assert (f"a right grasp among the best          1: {100 * summary['top_k']['1']['mean']:.1f} ± "
             f"{100 * summary['top_k']['1']['std']:.1f}  3: ") in report(summary)
+    # the causes of the failures, summed over the folds from each image's own cause, in CAUSES order
+    causes = [i["cause"] for r in summary["per_fold"] for i in r["per_image"] if not i["correct"]]
+    assert len(causes) > 0 and None not in causes
+    counts = ", ".join(f"{kind} {causes.count(kind)}" for kind in CAUSES)
+    assert f"\n  failures by cause, folds summed ({len(causes)}): {counts}\n" in report(summary)
     # without a validation part the kept checkpoint is the last step: both scorings agree
     last = summary["last_step"]
     assert last["folds"] == [0, 3] and [r["per_image"] for r in last["per_fold"]] == [

@@ -47,26 +47,6 @@ def angle_difference(a, b):
     return abs(normalize_angle(a - b))
 
 
-def grasps_to_corners(grasps):
-    """Corners of grasp rectangles.
-
-    Args:
-        grasps: ``(..., 5)`` as ``(x, y, w, h, theta)``.
-    Returns:
-        ``(..., 4, 2)`` corners ``[p0, p1, p2, p3]``, p0->p1 the opening edge.
-    """
-    xp = array_module(grasps)
-    x, y, w, h, theta = (grasps[..., i] for i in range(5))
-    t = xp.deg2rad(theta)
-    c, s = xp.cos(t), xp.sin(t)
-    ux, uy = w * c, -w * s  # opening edge p0->p1
-    vx, vy = h * s, h * c  # jaw edge p1->p2
-    x0, y0 = x - (ux + vx) / 2, y - (uy + vy) / 2
-    xs = xp.stack([x0, x0 + ux, x0 + ux + vx, x0 + vx], -1)
-    ys = xp.stack([y0, y0 + uy, y0 + uy + vy, y0 + vy], -1)
-    return xp.stack([xs, ys], -1)
-
-
 def directions(grasps):
     """Each grasp's opening direction ``u = (cos t, -sin t)`` and jaw direction ``v = (sin t,
     cos t)``, unit vectors of the convention above. Worked example: ``theta = 90`` opens along
@@ -81,6 +61,21 @@ def directions(grasps):
     t = xp.deg2rad(grasps[..., 4])
     c, s = xp.cos(t), xp.sin(t)
     return xp.stack([c, -s], -1), xp.stack([s, c], -1)
+
+
+def grasps_to_corners(grasps):
+    """Corners of grasp rectangles.
+
+    Args:
+        grasps: ``(..., 5)`` as ``(x, y, w, h, theta)``.
+    Returns:
+        ``(..., 4, 2)`` corners ``[p0, p1, p2, p3]``, p0->p1 the opening edge.
+    """
+    xp = array_module(grasps)
+    u, v = directions(grasps)
+    u, v = u * grasps[..., 2:3], v * grasps[..., 3:4]  # the opening edge p0->p1, the jaw edge p1->p2
+    p0 = grasps[..., :2] - (u + v) / 2
+    return xp.stack([p0, p0 + u, p0 + u + v, p0 + v], -2)
 
 
 def half_extents(grasps):

@@ -128,10 +128,9 @@ def _between_labels(top1: np.ndarray, gts: np.ndarray, jaccard_threshold: float,
     along = ((top1[:2] - gts[:, :2]) * jaw).sum(axis=1)  # (G,) signed px from each GT's centre
     slid = np.repeat(top1[None], len(gts), axis=0)
     slid[:, :2] -= along[:, None] * jaw
-    pair = np.eye(len(gts), dtype=bool)  # each slid copy against its own GT only
-    onto = ((jaccard(slid, gts, pair).diagonal() > jaccard_threshold)
-            & (angle_difference(slid[:, 4], gts[:, 4]) < angle_threshold)  # the metric's test, as metric.Overlap
-            & (np.abs(along) <= NEAR_LABELS_PX))
+    pair = np.eye(len(gts), dtype=bool)  # each slid copy against its own GT only: (G, 1) overlaps
+    own = Overlap(jaccard(slid, gts, pair).diagonal()[:, None], angle_difference(slid[:, 4], gts[:, 4])[:, None])
+    onto = own.correct(jaccard_threshold, angle_threshold) & (np.abs(along) <= NEAR_LABELS_PX)
     sides = [np.flatnonzero(onto & side) for side in (along > 0, along < 0)]
     if not all(len(side) for side in sides):
         return None

@@ -40,7 +40,8 @@ augmentation shifts the image; a regression trained on both can settle between t
 nobody labelled a grasp (``causes``' "between two labels": 27 of 97 failures of three seed-2
 image-wise cross-validations, model/README.md). With the minimum the anchor may commit to one labelled grasp, as
 in multiple-choice learning (Guzman-Rivera et al. 2012). Measured as a fine-tune on folder 01
-it raised the network's own top-1, not the re-ranked one, and not on those failures.
+it raised the network's own top-1 image-wise, not object-wise, not the re-ranked one on either
+split, and not on those failures.
 
 Optionally (``std``; the co-author's code, not the paper's text) the offsets' residuals are divided
 by per-term standard deviations before the smooth-L1, as Faster R-CNN's

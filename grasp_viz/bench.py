@@ -7,7 +7,7 @@ Each pair is timed interleaved (A, B, A, B, ...) so that machine noise hits both
    1a. that backbone (batch norm folded) vs the trained one; 1b. predict in channels-last vs
    contiguous memory; 1c. with test-time augmentation vs without; 1d. the two sibling heads
    as predict runs them (one matrix product, ``network.conv3x3_matrix``) vs two convolutions;
-   1e. with the checkpoint's re-ranker (``rerank.py``) vs without, where it has one;
+   1e. with the checkpoint's re-ranker and verifier (``rerank.py``, ``verify.py``) vs without, where it has them;
 2. the paper's matching vs IoU matching (rotated Jaccard >= 0.5, ``geometry.jaccard``) on the GTs of
    the dataset's centre crops;
 3. scoring a whole dataset with the rectangle metric (Tables I and II) vs one image;
@@ -106,9 +106,10 @@ def run(dataset, detector: Detector, repeats: int = 20, batch_size: int = 8, thr
         ta, tb = interleaved(lambda: net.heads(features), lambda: (net.reg_head(features), net.cls_head(features)), repeats)
     rows.append(line("1d. heads: product vs two convs", "product", ta, "two convs", tb))
 
-    # 1e. the checkpoint's re-ranker (rerank.py) vs the paper's order: what it adds to predict
-    if detector.reranker is not None:
-        unranked = replace(detector, reranker=None)
+    # 1e. the checkpoint's re-ranker and verifier (rerank.py, verify.py) vs the paper's order:
+    # what they add to predict
+    if detector.ranked_input():
+        unranked = replace(detector, reranker=None, verifier=None)
         ta, tb = interleaved(lambda: detector.predict(image), lambda: unranked.predict(image), repeats)
         rows.append(line("1e. predict: re-ranked vs not", "re-ranked", ta, "by score", tb))
 

@@ -4,8 +4,8 @@ One file per image, model and input (``PredictionCache``)::
 
     <directory>/v<VERSION>-<grasp-viz version>/<model hash>-<crop|full>-<cpu|cuda>[-tta]/<image key>.npz
 
-* ``model_hash``: SHA-256 of the architecture, the anchors, every weight and the re-ranker
-  applied (``Detector.reranker``), so a retrained checkpoint saved under an old name gets a
+* ``model_hash``: SHA-256 of the architecture, the anchors, every weight and the re-ranker and
+  verifier applied (``Detector.reranker``, ``Detector.verifier``), so a retrained checkpoint saved under an old name gets a
   folder of its own, and so does a model loaded with ``rerank=False``; test-time augmentation
   (``Detector.tta``) scores differently, so it has a folder of its own too;
 * ``image_key``: SHA-256 of the image file's resolved path, inode, size and modification
@@ -63,13 +63,15 @@ def default_cache_dir() -> Path:
 
 
 def model_hash(detector: Detector) -> str:
-    """SHA-256 (hex) of a detector's backbone, anchor config, re-ranker and weights (in
-    state-dict order)."""
+    """SHA-256 (hex) of a detector's backbone, anchor config, re-ranker, weights and verifier's
+    weights (in state-dict order)."""
     h = hashlib.sha256()
     reranker = None if detector.reranker is None else detector.reranker.to_json()
     h.update(json.dumps({"backbone": detector.model.backbone_name, "k": detector.model.k,
                          "anchors": asdict(detector.anchors), "reranker": reranker}, sort_keys=True).encode())
-    for name, value in detector.model.state_dict().items():
+    verifier = {} if detector.verifier is None else {f"verifier.{name}": value
+                                                      for name, value in detector.verifier.state_dict().items()}
+    for name, value in {**detector.model.state_dict(), **verifier}.items():
         value = value.detach().cpu().contiguous()
         h.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
         h.update(value.reshape(-1).numpy().tobytes())

@@ -226,7 +226,8 @@ def tta_option(p) -> None:
 
 def rerank_option(p) -> None:
     p.add_argument("--no-rerank", dest="rerank", action="store_false",
-                   help="the paper's order, by score, even where the checkpoint has a re-ranker (grasp_viz/rerank.py)")
+                   help="the paper's order, by score, even where the checkpoint has a re-ranker and verifier "
+                   "(grasp_viz/rerank.py, grasp_viz/verify.py)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -314,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--out", type=Path, help="output folder (default: runs/latest)")
         p.add_argument("--resume", type=Path, help="continue from a last.pt: its weights, optimiser, step and data stream")
         p.add_argument("--no-rerank", dest="rerank", action="store_false", default=None,
-                       help="fit no re-ranker at the end (grasp_viz/rerank.py): the checkpoints keep the paper's order")
+                       help="fit no re-ranker and verifier at the end (grasp_viz/rerank.py, grasp_viz/verify.py): "
+                       "the checkpoints keep the paper's order")
         p.add_argument("--no-progress", dest="progress", action="store_false",
                        help="no progress bar: stderr then carries only warnings and errors (for logs, child processes)")
 
@@ -343,9 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_cv_compare)
 
-    p = sub.add_parser("cv-rerank", help="a learned re-ranker of each image's 10 best candidates, fitted per fold "
-                       "on its training images, against the plain top-1 (writes RUN/rerank.json; several "
-                       "runs are also pooled)")
+    p = sub.add_parser("cv-rerank", help="a learned re-ranker of each image's 10 best candidates and a verifier "
+                       "of the 3 best, fitted per fold on its training images, against the plain top-1 (writes "
+                       "RUN/rerank.json; several runs are also pooled)")
     p.add_argument("folders", type=Path, nargs="+", metavar="RUN",
                    help="grasp-viz cv output folders (RUN/fold<F>/last.pt)")
     p.add_argument("--dataset", required=True, help="the Cornell root the run was made on")

@@ -11,8 +11,9 @@ image by image with ``pair_folds`` (``grasp-viz cv-compare A B``): per fold B - 
 images B fixes and breaks, and an exact sign test over the discordant images
 (``compare.sign_test``); several pairs (one per seed) are pooled over all their folds.
 
-``measure_reranker`` (``grasp-viz cv-rerank RUN``) fits the re-ranker (``rerank.py``) on each
-fold's training images and pairs it with the plain top-1 the same way.
+``measure_reranker`` (``grasp-viz cv-rerank RUN``) fits the re-ranker (``rerank.py``) and the
+verifier (``verify.py``) on each fold's training images and pairs the re-ranked top-1 with the
+plain one, and the verified with the re-ranked, the same way.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from grasp_viz.detector import Detector, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.metric import is_correct
 from grasp_viz.rerank import fit_on, rerank
+from grasp_viz.verify import fit_on as fit_verifier, verified
 from grasp_viz.train import TrainConfig, saved_run, split_ids, train_or_resume
 
 
@@ -45,7 +47,7 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
     summary's top level) and with the last step's weights (``summary["last_step"]``), so the
     effect of model selection on a small validation part is measured, not assumed; with
     ``cfg.ema``, a third time with the averaged weights (``summary["ema"]``); and where the last
-    step holds a re-ranker (every run fits one, ``train.add_rerankers``), once more without it,
+    step holds a re-ranker (every run fits one and a verifier, ``train.add_rerankers``), once more without them,
     in the paper's order (``summary["plain"]``). A long
     cross-validation may span days: call it again with the same settings and each fold that
     finished is scored without training, a cut one resumes (``train_or_resume``); the summary is
@@ -85,8 +87,8 @@ def cross_validate(cfg: TrainConfig, folds: list[int] | None = None, init_folds:
         paths = {"kept": checkpoint, "last": fold_cfg.out / "last.pt"} | ({"ema": fold_cfg.out / "ema.pt"} if cfg.ema > 0 else {})
         loaded = {path: Detector.load(path) for path in paths.values()}  # best.pt may be last.pt: load it once
         detectors = {name: loaded[path] for name, path in paths.items()}
-        if detectors["last"].reranker is not None:  # the last step in the paper's order too: the
-            # network's own ranking, which the re-ranker (rerank.py, not the paper's) changes
+        if detectors["last"].ranked_input():  # the last step in the paper's order too: the network's
+            # own ranking, which the re-ranker and verifier (rerank.py, verify.py, not the paper's) change
             detectors["plain"] = Detector.load(paths["last"], rerank=False)
         # where the fold trained (train.machine): a rerun repeats bit for bit only on the same machine
         machine = detectors["last"].meta.get("machine")
@@ -351,15 +353,19 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
 
 
 def measure_reranker(run, dataset) -> dict:
-    """The re-ranker (``rerank.py``) on a cross-validation ``run`` (``RUN/fold<F>/last.pt``,
-    ``grasp-viz cv-rerank``): per fold, fitted anew on the candidates of the fold's own training
-    images (the checkpoint's ``ids``) and scored on its validation and test images, against the
-    plain top-1 (the checkpoint's own re-ranker, where it has one, is left out).
+    """The re-ranker (``rerank.py``) and the verifier (``verify.py``) on a cross-validation
+    ``run`` (``RUN/fold<F>/last.pt``, ``grasp-viz cv-rerank``): per fold, both fitted anew on
+    the fold's own training images (the checkpoint's ``ids``) and scored on its validation and
+    test images: the re-ranked top-1 against the plain one, and the verified top-1 (the
+    verifier's pick among the re-ranked order's best) against the re-ranked one (what the
+    checkpoint holds of either is left out).
 
     Returns:
         ``{"folds": [{"fold", "weights", "test": part, "validation": part}], "test": total,
-        "validation": total}``; a part lists ``images``, ``plain`` and ``reranked`` (correct
-        counts), ``fixed`` and ``broken`` (ids); a total is ``reranker_total``'s.
+        "validation": total}``; a part lists ``images``, ``plain``, ``reranked`` and ``verified``
+        (correct counts), ``fixed`` and ``broken`` (ids: re-ranked against plain),
+        ``verifier_fixed`` and ``verifier_broken`` (verified against re-ranked); a total is
+        ``reranker_total``'s.
     """
     run = Path(run)
     paths = {int(p.parent.name[4:]): p for p in run.glob("fold*/last.pt") if p.parent.name[4:].isdigit()}
@@ -372,19 +378,28 @@ def measure_reranker(run, dataset) -> dict:
         ids = detector.meta.get("ids")
         if not ids or not ids.get("train"):
             raise ValueError(f"{path} lists no training images (ids): the re-ranker has nothing to fit on")
-        reranker = fit_on(detector, cornell_items(data, ids["train"]))
+        train_items = cornell_items(data, ids["train"])
+        reranker, verifier = fit_on(detector, train_items), fit_verifier(detector, train_items)
         predicted = {part: [(item, detector.predict(item.image)) for item in cornell_items(data, ids[part])]
                      for part in ("val", "test")}
         entry = {"fold": fold, "weights": reranker.to_json()}
         for part, name in (("val", "validation"), ("test", "test")):
-            plain, reranked = {}, {}
+            plain, reranked, checked = {}, {}, {}
             for item, prediction in predicted[part]:
-                plain[item.id] = bool(is_correct(prediction.top1()[None], item.grasps)[0])
-                pick = rerank(prediction, item.image.shape[:2], reranker)[0]
-                reranked[item.id] = bool(is_correct(prediction.grasps[pick][None], item.grasps)[0])
+                def passes(index) -> bool:
+                    return bool(is_correct(prediction.grasps[index][None], item.grasps)[0])
+
+                order = rerank(prediction, item.image.shape[:2], reranker)
+                plain[item.id] = passes(prediction.score_order()[0])
+                reranked[item.id] = passes(order[0])
+                checked[item.id] = passes(verified(prediction, item.image, verifier, order)[0]) \
+                    if verifier is not None else reranked[item.id]
             entry[name] = {"images": len(plain), "plain": sum(plain.values()), "reranked": sum(reranked.values()),
+                           "verified": sum(checked.values()),
                            "fixed": [i for i in plain if reranked[i] and not plain[i]],
-                           "broken": [i for i in plain if plain[i] and not reranked[i]]}
+                           "broken": [i for i in plain if plain[i] and not reranked[i]],
+                           "verifier_fixed": [i for i in plain if checked[i] and not reranked[i]],
+                           "verifier_broken": [i for i in plain if reranked[i] and not checked[i]]}
         folds.append(entry)
     return {"run": str(run), "folds": folds,
             **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
@@ -392,15 +407,18 @@ def measure_reranker(run, dataset) -> dict:
 
 def reranker_total(parts: list[dict]) -> dict:
     """Folds' parts (``measure_reranker``'s) together: the counts, the sign test ``p`` of all
-    images fixed against all broken, and, per fold as cv's summary gives it, the mean and std of
-    the plain and the re-ranked top-1 and of their change."""
-    fixed, broken = sum(len(p["fixed"]) for p in parts), sum(len(p["broken"]) for p in parts)
-    plain, reranked = (np.array([p[key] / p["images"] for p in parts]) for key in ("plain", "reranked"))
-    return {"images": sum(p["images"] for p in parts), "plain": sum(p["plain"] for p in parts),
-            "reranked": sum(p["reranked"] for p in parts), "fixed": fixed, "broken": broken,
-            "p": sign_test(fixed, broken),
+    images fixed against all broken (``verifier_p``: the verifier's), and, per fold as cv's
+    summary gives it, the mean and std of the plain, re-ranked and verified top-1 and of the
+    changes (``change``: re-ranked minus plain; ``verifier_change``: verified minus re-ranked)."""
+    count = {key: sum(len(p[key]) for p in parts) for key in ("fixed", "broken", "verifier_fixed", "verifier_broken")}
+    top1 = {key: np.array([p[key] / p["images"] for p in parts]) for key in ("plain", "reranked", "verified")}
+    return {"images": sum(p["images"] for p in parts), **{key: sum(p[key] for p in parts) for key in top1}, **count,
+            "p": sign_test(count["fixed"], count["broken"]),
+            "verifier_p": sign_test(count["verifier_fixed"], count["verifier_broken"]),
             **{key: {"mean": float(v.mean()), "std": float(v.std())}
-               for key, v in (("plain_top1", plain), ("reranked_top1", reranked), ("change", reranked - plain))}}
+               for key, v in (*((f"{name}_top1", v) for name, v in top1.items()),
+                              ("change", top1["reranked"] - top1["plain"]),
+                              ("verifier_change", top1["verified"] - top1["reranked"]))}}
 
 
 def reranker_pooled(summaries: list[dict]) -> dict:
@@ -415,15 +433,21 @@ def reranker_report(summary: dict, per_fold: bool = True) -> str:
     """The lines ``grasp-viz cv-rerank`` prints (``measure_reranker``'s or ``reranker_pooled``'s
     summary): per fold, then the totals."""
     def counts(part: dict, fixed: int, broken: int) -> str:
-        return f"{part['plain']} -> {part['reranked']} of {part['images']} ({fixed} fixed, {broken} broken)"
+        return (f"{part['plain']} -> {part['reranked']} -> {part['verified']} of {part['images']} "
+                f"({fixed} fixed, {broken} broken)")
 
     lines = [f"fold {f['fold']}: " + "; ".join(
         f"{name} {counts(f[name], len(f[name]['fixed']), len(f[name]['broken']))}" for name in ("test", "validation"))
         for f in summary["folds"]] if per_fold else []
+    lines.append("plain -> re-ranked -> verified; fixed and broken: re-ranked against plain")
     for name in ("test", "validation"):
         t = summary[name]
         lines.append(f"{name}, {len(summary['folds'])} folds: top-1 {100 * t['plain_top1']['mean']:.1f} -> "
                      f"{100 * t['reranked_top1']['mean']:.1f} ± {100 * t['reranked_top1']['std']:.1f} %, change "
                      f"{100 * t['change']['mean']:+.1f} ± {100 * t['change']['std']:.1f} points; "
                      f"{counts(t, t['fixed'], t['broken'])}, sign test p = {t['p']:.2f}")
+        lines.append(f"{name}, the verifier: top-1 {100 * t['verified_top1']['mean']:.1f} ± "
+                     f"{100 * t['verified_top1']['std']:.1f} %, change {100 * t['verifier_change']['mean']:+.1f} ± "
+                     f"{100 * t['verifier_change']['std']:.1f} points against the re-ranked; "
+                     f"{t['verifier_fixed']} fixed, {t['verifier_broken']} broken, sign test p = {t['verifier_p']:.2f}")
     return "\n".join(lines)

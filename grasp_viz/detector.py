@@ -15,7 +15,9 @@ re-ranks the plain candidates and moves none of them.
 
 A checkpoint that ``grasp-viz train`` fitted a re-ranker for (``rerank.py``, not in the paper)
 orders each prediction's 10 best candidates by it (``Prediction.ranked``): the top-1 is then
-the re-ranker's choice among them. ``Detector.load(..., rerank=False)`` keeps the paper's order.
+the re-ranker's choice among them; one that it also fitted a verifier for (``verify.py``, not
+in the paper) then sorts the 3 best of that order by the verifier's look at each box's pixels.
+``Detector.load(..., rerank=False)`` keeps the paper's order: neither stage.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ from grasp_viz.geometry import half_extents
 from grasp_viz.metric import agree
 from grasp_viz.network import FCGN, fused
 from grasp_viz.paths import MODEL_DIR
-from grasp_viz.rerank import Reranker, rerank
+from grasp_viz.rerank import K, Reranker, rerank
+from grasp_viz.verify import PICK, VerifierNet, from_state, verified
 
 DEFAULT_CHECKPOINT = MODEL_DIR / "fcgn_mobilenet_v2.pt"
 # torch warns about a pickle protocol it may not support, then read_checkpoint says in one
@@ -173,8 +176,10 @@ class Detector:
     # Orders each centre-crop prediction's best candidates (``Prediction.ranked``) where there
     # is no test-time augmentation: it was fitted on plain scores of the crop (rerank.py).
     reranker: Reranker | None = None
-    # The user's choice (``--no-rerank``: False), kept apart from ``reranker``, which is also
-    # None for a checkpoint that has none: ``load_like`` carries it to the next checkpoint.
+    # Then sorts the 3 best of that order by their pixels (verify.py), on the same inputs.
+    verifier: VerifierNet | None = None
+    # The user's choice (``--no-rerank``: False, neither stage), kept apart from ``reranker`` and
+    # ``verifier``, also None for a checkpoint without them: ``load_like`` carries it on.
     rerank: bool = True
     # What predict runs: ``model`` with its batch norms and input normalisation folded
     # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
@@ -193,7 +198,7 @@ class Detector:
              rerank: bool = True) -> "Detector":
         """Load a checkpoint written by ``grasp-viz train`` (default: the shipped model) onto
         ``device`` (see ``resolve_device``), whichever device it was trained on; ``tta``: see
-        the module's docstring; ``rerank``: apply the checkpoint's re-ranker, where it has one."""
+        the module's docstring; ``rerank``: apply the checkpoint's re-ranker and verifier, where it has them."""
         path = Path(path) if path is not None else DEFAULT_CHECKPOINT
         checkpoint = read_checkpoint(path)
         try:
@@ -204,11 +209,12 @@ class Detector:
         load_weights(model, checkpoint, path)
         # channels_last: oneDNN's depthwise convolutions run faster in it (bench figure 1b)
         model.to(resolve_device(device), memory_format=torch.channels_last).eval()
-        meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer", "reranker")}
+        meta = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "optimizer", "reranker", "verifier")}
         meta["path"] = str(path)
         reranker = Reranker.from_json(checkpoint["reranker"], path) if rerank and "reranker" in checkpoint else None
+        verifier = from_state(checkpoint["verifier"], path) if rerank and "verifier" in checkpoint else None
         try:
-            return cls(model, anchors, meta, tta, reranker, rerank)
+            return cls(model, anchors, meta, tta, reranker, verifier, rerank)
         except ValueError as error:  # the model and its anchors do not fit together (__post_init__)
             raise ValueError(f"{path} is not a grasp-viz checkpoint: {error}") from error
 
@@ -281,21 +287,27 @@ class Detector:
             grid=frame.grid,
         )
         if self.ranked_input(full_image):
-            prediction = replace(prediction, ranked=rerank(prediction, image.shape[:2], self.reranker))
+            ranked = prediction.score_order()[:K] if self.reranker is None else \
+                rerank(prediction, image.shape[:2], self.reranker)
+            if self.verifier is not None:
+                ranked = verified(prediction, image, self.verifier, ranked)
+            prediction = replace(prediction, ranked=ranked)
         return prediction
 
     def ranked_input(self, full_image: bool = False) -> bool:
-        """Whether the re-ranker orders predictions of this input (``Prediction.ranked``): there
-        is one and no test-time augmentation, and the input is the centre crop it was fitted on."""
-        return self.reranker is not None and not self.tta and not full_image
+        """Whether the re-ranker and verifier order predictions of this input
+        (``Prediction.ranked``): there is one of them and no test-time augmentation, and the input
+        is the centre crop they were fitted on."""
+        return (self.reranker is not None or self.verifier is not None) and not self.tta and not full_image
 
     def order_notice(self, full_image: bool = False) -> str | None:
         """The line ``eval`` and ``serve`` tell the user where the re-ranker orders this input's
         predictions (``ranked_input``); ``None`` where the paper's order by score stands."""
         if not self.ranked_input(full_image):
             return None
-        return (f"{self.meta['path']}: its re-ranker orders each image's 10 best candidates "
-                "(--no-rerank: the paper's order)")
+        stages = [f"its re-ranker orders each image's {K} best candidates"] * (self.reranker is not None) \
+            + [f"its verifier the {PICK} best by their pixels"] * (self.verifier is not None)
+        return f"{self.meta['path']}: {', '.join(stages)} (--no-rerank: the paper's order)"
 
 
 def checkpoint_dict(model: FCGN, anchors: AnchorConfig, **extra) -> dict:
@@ -360,6 +372,8 @@ def read_checkpoint(path, resumable: bool = False) -> dict:
                          + (f" and {len(bad) - 3} more" if len(bad) > 3 else ""))
     if "reranker" in checkpoint:
         Reranker.from_json(checkpoint["reranker"], path)
+    if "verifier" in checkpoint:
+        from_state(checkpoint["verifier"], path)
     return checkpoint
 
 

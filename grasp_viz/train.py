@@ -44,6 +44,7 @@ from grasp_viz.matching import UNMATCHED
 from grasp_viz.network import FCGN, load_imagenet
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.rerank import fit_on
+from grasp_viz.verify import fit_on as fit_verifier
 from grasp_viz.splits import find_object_map, image_folds, object_folds, read_object_map
 
 # torchvision's MobileNetV2 ImageNet file; see README "ImageNet weights" for how to get it.
@@ -121,8 +122,9 @@ class TrainConfig:
     # Decay of an exponential moving average of the weights, validated and saved as ema.pt beside
     # the raw ones (0: none, as in the paper; ~0.998 smooths the last few hundred steps).
     ema: float = 0.0
-    # At the end, fit the re-ranker of each image's 10 best candidates (rerank.py; not the
-    # paper's) on the full training images, into every checkpoint written: Detector applies it.
+    # At the end, fit the re-ranker of each image's 10 best candidates (rerank.py) and the
+    # verifier of the 3 best (verify.py; neither the paper's) on the full training images, into
+    # every checkpoint written: Detector applies them.
     rerank: bool = True
     out: Path = Path("runs/latest")
     resume: Path | None = None
@@ -434,12 +436,14 @@ def write_checkpoint(checkpoint: dict, path: Path) -> None:
 
 
 def add_rerankers(cfg: TrainConfig, items: list | None = None) -> None:
-    """Fit the re-ranker (``rerank.fit_on``) of each checkpoint in ``cfg.out`` that has none,
-    on ``items`` (default: the run's ``full_images``), and store it in the file. Every save of
-    weights drops the re-ranker (``checkpoint_dict`` has none), so one found was fitted on its
-    file's weights; a run killed while fitting gets the rest at its next call."""
+    """Fit the re-ranker (``rerank.fit_on``) and the verifier (``verify.fit_on``) of each
+    checkpoint in ``cfg.out`` that lacks them, on ``items`` (default: the run's
+    ``full_images``), and store them in the file. Every save of weights drops both
+    (``checkpoint_dict`` has neither), so one found was fitted on its file's weights; a run
+    killed while fitting gets the rest at its next call."""
     paths = [cfg.out / name for name in ("best.pt", "last.pt", "ema.pt") if (cfg.out / name).exists()]
-    missing = [(path, checkpoint) for path in paths if "reranker" not in (checkpoint := read_checkpoint(path))]
+    missing = [(path, checkpoint) for path in paths
+               if not {"reranker", "verifier"} <= (checkpoint := read_checkpoint(path)).keys()]
     if not missing:
         return
     if items is None:
@@ -448,10 +452,20 @@ def add_rerankers(cfg: TrainConfig, items: list | None = None) -> None:
                             LabelStore.existing(cfg.labels, data) if cfg.labels is not None else None)
     if not items:  # crops alone: nothing of the benchmark's kind to fit on
         return
+    fitted = []  # (state_dict, reranker, verifier): best.pt is often last.pt's weights, fitted once
     for path, checkpoint in missing:
-        checkpoint["reranker"] = fit_on(Detector.load(path, cfg.device, rerank=False), items).to_json()
+        state = checkpoint["state_dict"]
+        same = next((f for f in fitted if f[0].keys() == state.keys() and all(torch.equal(f[0][k], state[k]) for k in state)),
+                    None)
+        detector = Detector.load(path, cfg.device, rerank=False) if same is None else None
+        if "reranker" not in checkpoint:
+            checkpoint["reranker"] = same[1] if same is not None else fit_on(detector, items).to_json()
+        if "verifier" not in checkpoint:
+            checkpoint["verifier"] = same[2] if same is not None else \
+                fit_verifier(detector, items, cfg.train_seed or 0).state_dict()
+        fitted.append((state, checkpoint["reranker"], checkpoint["verifier"]))
         write_checkpoint(checkpoint, path)
-    print(f"re-ranker fitted on the {len(items)} full training images into "
+    print(f"re-ranker and verifier fitted on the {len(items)} full training images into "
           f"{', '.join(path.name for path, _ in missing)}", flush=True)
 
 

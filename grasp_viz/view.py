@@ -199,11 +199,14 @@ def legend_html(styles: dict) -> str:
 
 
 def retrain_progress(step: int, total: int, elapsed: float) -> str:
-    """"step 40 / 150 · 0:32 elapsed · about 1:28 left", the time left from the mean step so far."""
+    """"step 40 / 150 · 0:32 elapsed · about 1:28 left", the time left from the mean step so far;
+    after the last step, what the run does before it ends (``train.add_rerankers``: a minute or
+    two of CPU for the verifier)."""
     def clock(seconds: float) -> str:
         minutes, seconds = divmod(int(round(seconds)), 60)
         return f"{minutes}:{seconds:02d}"
-    left = f"about {clock(elapsed / step * (total - step))} left" if step else "time left: after the first step"
+    left = "fitting the re-ranker and verifier" if step >= total else \
+        f"about {clock(elapsed / step * (total - step))} left" if step else "time left: after the first step"
     return f"step {step} / {total} · {clock(elapsed)} elapsed · {left}"
 
 

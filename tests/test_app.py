@@ -349,7 +349,8 @@ def test_retrain_from_the_browser_moves_the_progress_bar_and_changes_the_model(t
             c = app.retrain.comparison
             return c is not None and tab.handles["fixed"].options == (
                 "-", *(f"fixed {i}" for i in c.fixed()), *(f"broken {i}" for i in c.broken()))
-        wait_for(adopted, timeout=120, what="the new model and its before / after")
+        # (after the steps, the child fits the re-ranker and verifier: a minute here, more on a busy machine)
+        wait_for(adopted, timeout=360, what="the new model and its before / after")
         assert app.session.model == tab.handles["model"].value == "v1 (retrained)"
         assert (tmp_path / "labels" / "models" / "v1" / "last.pt").exists()
         wait_for(lambda: "Retrained → v1" in page.inner_text("body"), what="the result in the page")

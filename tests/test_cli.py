@@ -110,6 +110,7 @@ def test_eval_and_predict_apply_the_checkpoints_reranker_unless_told_not_to(tmp_
     weights[FEATURES.index("rank")] = 1.0  # the 10th best by score first: a bad re-ranker, told apart
     saved = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
     saved["reranker"] = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights).to_json()
+    del saved["verifier"]  # the re-ranker alone (the verifier would mend its picks; tests/test_detector.py)
     path = tmp_path / "reranked.pt"
     torch.save(saved, path)
     image = open_cornell(DEMO_ROOT).load_image("pcd0000")

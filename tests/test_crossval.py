@@ -11,7 +11,7 @@ from grasp_viz.causes import CAUSES
 from grasp_viz.cornell import open_cornell
 from grasp_viz.cli import main
 from grasp_viz.compare import sign_test
-from grasp_viz.crossval import (cross_validate, held_out, measure_reranker, pair_folds, pairs_report, pooled, read_summary,
+from grasp_viz.crossval import (cross_validate, held_out, pair_folds, pairs_report, pooled, read_summary,
                                 report, reranker_pooled, reranker_total)
 from grasp_viz.data import cornell_items, image_hash
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
@@ -22,7 +22,7 @@ from grasp_viz.train import TrainConfig, split_ids
 
 
 def test_cross_validation_summary_is_the_mean_and_spread_of_the_folds(tmp_path):
-    cfg = TrainConfig(split="object", folds=5, iterations=1, batch_size=2, warmup=1, pretrained=None,
+    cfg = TrainConfig(rerank=False, split="object", folds=5, iterations=1, batch_size=2, warmup=1, pretrained=None,
                       val_fraction=0, progress=False, eval_every=10, out=tmp_path)
     summary = cross_validate(cfg, folds=[0, 3])
     assert summary["folds"] == [0, 3] and len(summary["per_fold"]) == 2
@@ -116,7 +116,7 @@ def test_the_last_step_and_the_ema_are_scored_on_the_validation_part_per_image(t
 
 
 def test_cross_validation_scores_the_weight_average_too(tmp_path):
-    cfg = TrainConfig(split="object", folds=5, iterations=2, batch_size=2, warmup=1, pretrained=None,
+    cfg = TrainConfig(rerank=False, split="object", folds=5, iterations=2, batch_size=2, warmup=1, pretrained=None,
                       val_fraction=0, progress=False, eval_every=10, out=tmp_path, ema=1e-12)
     summary = cross_validate(cfg, folds=[1])
     # decay ~0: the average is the last weights, so it scores exactly as the last step
@@ -125,7 +125,7 @@ def test_cross_validation_scores_the_weight_average_too(tmp_path):
 
 
 def test_a_second_call_scores_finished_folds_resumes_cut_ones_and_refuses_other_settings(tmp_path, monkeypatch):
-    cfg = TrainConfig(split="image", folds=5, iterations=4, batch_size=2, warmup=1, pretrained=None,
+    cfg = TrainConfig(rerank=False, split="image", folds=5, iterations=4, batch_size=2, warmup=1, pretrained=None,
                       val_fraction=0.2, progress=False, eval_every=2, out=tmp_path)
     first = cross_validate(cfg, folds=[0])
     calls = []
@@ -208,7 +208,7 @@ def test_a_start_that_trained_on_a_test_image_is_refused_by_its_pixels(tmp_path)
 
 
 def test_a_fine_tune_of_each_fold_starts_from_that_folds_model_and_no_other(tmp_path):
-    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1, pretrained=None,
+    cfg = TrainConfig(rerank=False, split="image", folds=5, iterations=1, batch_size=2, warmup=1, pretrained=None,
                       val_fraction=0, progress=False, eval_every=10, out=tmp_path / "first")
     cross_validate(cfg, folds=[0, 2])
     fine = replace(cfg, lr=1e-12, out=tmp_path / "fine")  # lr ~0: each fold's weights stay its start's
@@ -241,7 +241,7 @@ def test_a_fine_tune_of_each_fold_starts_from_that_folds_model_and_no_other(tmp_
 
 def test_a_summary_without_per_fold_fits_is_refused_naming_it(tmp_path):
     run = write_summary(tmp_path / "run", "image", {0: {"pcd0100": True}})  # no last_step folds or fit
-    cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, pretrained=None, val_fraction=0,
+    cfg = TrainConfig(rerank=False, split="image", folds=5, iterations=1, batch_size=2, pretrained=None, val_fraction=0,
                       progress=False, out=run)
     with pytest.raises(ValueError, match=rf"^{run}/summary.json: written by an earlier grasp-viz"):
         cross_validate(cfg, folds=[1])
@@ -372,33 +372,44 @@ def test_pairing_refuses_runs_that_are_not_the_same_folds(tmp_path, capsys):
         read_summary(tmp_path / "list.json")
 
 
-def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, capsys):
+def test_the_reranker_and_verifier_are_measured_per_fold_against_the_plain_top1(tmp_path, capsys):
     cfg = TrainConfig(split="image", folds=5, iterations=1, batch_size=2, warmup=1,
                       init=unlisted_shipped_weights(tmp_path / "init.pt"), lr=1e-12, val_fraction=0.2,
                       progress=False, eval_every=10, out=tmp_path / "cv")
-    cv = cross_validate(cfg, folds=[1, 4])  # each fold's training fitted its re-ranker into last.pt
-    summary = measure_reranker(tmp_path / "cv", DEMO_ROOT)
+    cv = cross_validate(cfg, folds=[1, 4])  # each fold's training fitted its re-ranker and verifier into last.pt
+    capsys.readouterr()  # what cv printed
+    # cv-rerank: measure_reranker, written to RUN/rerank.json and printed (a fit of the verifier
+    # per fold is most of this test's minutes: the summary is read back, not measured twice)
+    assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
+    summary = json.loads((tmp_path / "cv" / "rerank.json").read_text())
+    printed = capsys.readouterr().out
     assert [f["fold"] for f in summary["folds"]] == [1, 4]
     data = open_cornell(DEMO_ROOT)
     for fold, last in zip(summary["folds"], cv["last_step"]["per_fold"]):
         path = tmp_path / "cv" / f"fold{fold['fold']}" / "last.pt"
         assert fold["weights"] == Detector.load(path).reranker.to_json()  # the fit training made, anew
-        # the re-ranked top-1 is the one cv scored with the checkpoint, image by image ...
-        assert fold["test"]["reranked"] == sum(i["correct"] for i in last["per_image"])
-        assert fold["validation"]["reranked"] == sum(i["correct"] for i in last["validation"]["per_image"])
-        # ... and the plain one that of the checkpoint without its re-ranker
+        # the verified top-1 is the one cv scored with the checkpoint (the same fits, anew) ...
+        assert fold["test"]["verified"] == sum(i["correct"] for i in last["per_image"])
+        assert fold["validation"]["verified"] == sum(i["correct"] for i in last["validation"]["per_image"])
+        # ... the re-ranked one that of the checkpoint without its verifier ...
+        unverified = replace(Detector.load(path), verifier=None)
+        ids = [i["id"] for i in last["per_image"]]
+        assert fold["test"]["reranked"] == round(evaluate_items(unverified, cornell_items(data, ids)).accuracy * len(ids))
+        # ... and the plain one that of the checkpoint without either
         plain = Detector.load(path, rerank=False)
         for part, ids in (("test", [i["id"] for i in last["per_image"]]),
                           ("validation", [i["id"] for i in last["validation"]["per_image"]])):
             assert fold[part]["plain"] == round(evaluate_items(plain, cornell_items(data, ids)).accuracy * len(ids))
             p = fold[part]
             assert p["reranked"] - p["plain"] == len(p["fixed"]) - len(p["broken"])
+            assert p["verified"] - p["reranked"] == len(p["verifier_fixed"]) - len(p["verifier_broken"])
         assert set(fold["test"]["fixed"]) <= {i["id"] for i in last["per_image"] if i["correct"]}
     tested = summary["test"]
     assert tested["images"] == 12 and tested["p"] == sign_test(tested["fixed"], tested["broken"])
-    # the mean over folds, as cv's summary gives it: the re-ranked mean is cv's last-step accuracy
-    # (the checkpoints' own re-rankers are the same fits)
-    assert tested["reranked_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
+    assert tested["verifier_p"] == sign_test(tested["verifier_fixed"], tested["verifier_broken"])
+    # the mean over folds, as cv's summary gives it: the verified mean is cv's last-step accuracy
+    # (the checkpoints' own re-rankers and verifiers are the same fits)
+    assert tested["verified_top1"]["mean"] == pytest.approx(cv["last_step"]["table_i_jaccard_at_30deg"]["0.25"]["mean"])
     # cv scores the last step in the paper's order too, image by image: the checkpoint without its
     # re-ranker, cv-rerank's plain counts
     assert cv["plain"]["folds"] == [1, 4]
@@ -414,18 +425,17 @@ def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, caps
     paired = pair_folds(cv, cv, "plain")  # what cv-compare --checkpoint plain pairs
     assert [p.a for p in paired] == [f["test"]["plain"] / f["test"]["images"] for f in summary["folds"]]
     assert "last step in the paper's order (no re-ranker):" in report(cv)
-    capsys.readouterr()  # what cv printed
-    assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
-    assert json.loads((tmp_path / "cv" / "rerank.json").read_text()) == json.loads(json.dumps(summary))
-    printed = capsys.readouterr().out
     assert printed.splitlines()[0].startswith(f"fold 1: test {summary['folds'][0]['test']['plain']} -> ")
     assert (f"test, 2 folds: top-1 {100 * tested['plain_top1']['mean']:.1f} -> "
             f"{100 * tested['reranked_top1']['mean']:.1f} ± ") in printed
     assert f"sign test p = {tested['p']:.2f}" in printed
+    assert (f"test, the verifier: top-1 {100 * tested['verified_top1']['mean']:.1f} ± "
+            f"{100 * tested['verified_top1']['std']:.1f} %") in printed
     # two runs (here the same one twice): each reported, then every fold of both pooled
     assert main(["cv-rerank", str(tmp_path / "cv"), str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
     printed = capsys.readouterr().out
-    assert printed.count(f"{tmp_path / 'cv'}:\n") == 2 and "pooled over 2 runs:\ntest, 4 folds: " in printed
+    assert printed.count(f"{tmp_path / 'cv'}:\n") == 2
+    assert "pooled over 2 runs:\nplain -> re-ranked -> verified; fixed and broken: re-ranked against plain\ntest, 4 folds: " in printed
     assert (f"validation, 4 folds: top-1 {100 * summary['validation']['plain_top1']['mean']:.1f} -> "
             f"{100 * summary['validation']['reranked_top1']['mean']:.1f}") in printed
     pooled = reranker_pooled([summary, summary])["test"]
@@ -436,10 +446,14 @@ def test_the_reranker_is_measured_per_fold_against_the_plain_top1(tmp_path, caps
 
 
 def test_folds_add_up_per_image_and_average_per_fold():
-    parts = [{"images": 20, "plain": 15, "reranked": 18, "fixed": ["a", "b", "c"], "broken": []},
-             {"images": 10, "plain": 9, "reranked": 8, "fixed": [], "broken": ["d"]}]
+    parts = [{"images": 20, "plain": 15, "reranked": 18, "verified": 19, "fixed": ["a", "b", "c"], "broken": [],
+              "verifier_fixed": ["e"], "verifier_broken": []},
+             {"images": 10, "plain": 9, "reranked": 8, "verified": 8, "fixed": [], "broken": ["d"],
+              "verifier_fixed": ["f"], "verifier_broken": ["g"]}]
     t = reranker_total(parts)
     assert (t["images"], t["plain"], t["reranked"], t["fixed"], t["broken"]) == (30, 24, 26, 3, 1)
+    assert (t["verified"], t["verifier_fixed"], t["verifier_broken"], t["verifier_p"]) == (27, 2, 1, 1.0)
+    assert t["verifier_change"] == pytest.approx({"mean": 0.025, "std": 0.025})  # +5 and 0 points
     assert t["p"] == 0.625  # 2 * (1 + 4) / 16
     assert t["plain_top1"] == pytest.approx({"mean": 0.825, "std": 0.075})  # 75 and 90 %
     assert t["reranked_top1"] == pytest.approx({"mean": 0.85, "std": 0.05})  # 90 and 80 %

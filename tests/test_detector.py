@@ -1,5 +1,6 @@
 import math
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from grasp_viz.detector import Detector, Prediction, checkpoint_dict, decode_out
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.rerank import FEATURES, Reranker
+from grasp_viz.verify import VerifierNet, patches
 
 
 def zero_delta_detector(seed=0):
@@ -140,6 +142,56 @@ def test_a_checkpoints_reranker_orders_the_ten_best_of_the_crop_and_nothing_else
     # fitted on plain scores of the centre crop: not applied to TTA votes or the full image
     assert Detector.load(path, tta=True).predict(image).ranked is None
     assert Detector.load(path).predict(image, full_image=True).ranked is None
+
+
+def test_a_checkpoints_verifier_sorts_the_three_best_of_the_reranked_order_by_their_boxes(tmp_path):
+    detector = zero_delta_detector()
+    torch.nn.init.normal_(detector.model.reg_head.bias, std=0.3)  # each of the k anchors its own width
+    weights = np.zeros(len(FEATURES))
+    weights[FEATURES.index("log_w")] = -1.0  # the re-ranker: the narrowest of the 10 best first
+    torch.manual_seed(0)
+    verifier = VerifierNet().eval()
+    path = tmp_path / "model.pt"
+    torch.save(checkpoint_dict(detector.model, detector.anchors, reranker=Reranker(
+        np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights).to_json(), verifier=verifier.state_dict()), path)
+    loaded = Detector.load(path)
+    assert "verifier" not in loaded.meta and loaded.verifier.state_dict().keys() == verifier.state_dict().keys()
+    assert all(torch.equal(v, verifier.state_dict()[k]) for k, v in loaded.verifier.state_dict().items())
+    assert "its verifier the 3 best by their pixels (--no-rerank: the paper's order)" in loaded.order_notice()
+    assert Detector.load(path, rerank=False).verifier is None
+
+    image = open_cornell(DEMO_ROOT).load_image("pcd0003")
+    plain = Detector.load(path, rerank=False).predict(image)
+    assert plain.ranked is None
+    best = plain.score_order()[:10]
+    narrowest = best[np.argsort(plain.grasps[best, 2], kind="stable")]  # the re-ranker's order
+    with torch.no_grad():  # the stored verifier's own logits of the 3 it sorts
+        logits = verifier(torch.from_numpy(patches(image, plain.grasps[narrowest[:3]]))).numpy()
+    expected = narrowest[:3][np.argsort(-logits, kind="stable")].tolist() + narrowest[3:].tolist()
+    assert loaded.predict(image).ranked.tolist() == expected
+
+    def smallest(x):  # a stand-in verifier: the smaller the drawn box, the higher the logit
+        return -x[:, 3].mean((1, 2))
+
+    both = replace(loaded, verifier=smallest)
+    ranked = both.predict(image)
+    head = narrowest[:3]
+    area = plain.grasps[head, 2] * plain.grasps[head, 3]
+    smallest_first = head[np.argsort(area, kind="stable")]
+    assert ranked.ranked.tolist() == smallest_first.tolist() + narrowest[3:].tolist() != narrowest.tolist()
+    assert ranked.top1().tolist() == plain.grasps[smallest_first[0]].tolist()
+    # the verifier without the re-ranker sorts the 3 best by score; neither on TTA votes or the full image
+    alone = replace(both, reranker=None).predict(image)
+    assert alone.ranked.tolist() == best[:3][np.argsort(plain.grasps[best[:3], 2] * plain.grasps[best[:3], 3],
+                                                        kind="stable")].tolist() + best[3:].tolist()
+    assert Detector.load(path, tta=True).predict(image).ranked is None
+    assert Detector.load(path).predict(image, full_image=True).ranked is None
+    # a damaged verifier is refused on loading, naming the file
+    broken = torch.load(path, weights_only=True)
+    broken["verifier"]["head.bias"] = torch.tensor([float("inf")])
+    torch.save(broken, tmp_path / "broken.pt")
+    with pytest.raises(ValueError, match=re.escape(f"{tmp_path / 'broken.pt'} has a verifier with non-finite")):
+        read_checkpoint(tmp_path / "broken.pt")
 
 
 def test_load_like_keeps_the_tta_and_the_rerank_choice_for_the_next_checkpoint(tmp_path):

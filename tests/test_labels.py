@@ -311,7 +311,7 @@ def test_training_reads_the_corrected_positives(tmp_path):
     store.add("pcd0009", GRASP)
     (item,) = cornell_items(DATA, ["pcd0009"], store)
     np.testing.assert_allclose(item.grasps, [GRASP])
-    cfg = TrainConfig(labels=tmp_path / "labels", iterations=1, batch_size=2, warmup=1, pretrained=None,
+    cfg = TrainConfig(rerank=False, labels=tmp_path / "labels", iterations=1, batch_size=2, warmup=1, pretrained=None,
                       val_fraction=0, progress=False, eval_every=5, out=tmp_path / "run")
     import torch
 
@@ -339,6 +339,6 @@ def test_train_stops_at_a_tampered_store_file_with_its_name(tmp_path, capsys):
     labels = tmp_path / "labels"
     LabelStore(labels, DATA).add("pcd0002", GRASP)
     (labels / "pcd0002.json").write_text("null")
-    code = main(["train", "--labels", str(labels), "--iterations", "1", "--no-pretrained", "--out", str(tmp_path / "run")])
+    code = main(["train", "--no-rerank", "--labels", str(labels), "--iterations", "1", "--no-pretrained", "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert code == 2 and "pcd0002.json: corrupt corrections file" in err and "Traceback" not in err

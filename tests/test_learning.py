@@ -25,7 +25,7 @@ def test_training_on_the_demo_set_detects_grasps_on_unseen_images(tmp_path, mobi
     load_imagenet(untrained, mobilenet_weights)
     before = evaluate_items(Detector(untrained.eval(), AnchorConfig(), {}), items).accuracy
 
-    cfg = TrainConfig(iterations=ITERATIONS, batch_size=8, val_fraction=0, schedule="cosine",
+    cfg = TrainConfig(rerank=False, iterations=ITERATIONS, batch_size=8, val_fraction=0, schedule="cosine",
                       pretrained=mobilenet_weights, out=tmp_path / "run", progress=False, eval_every=ITERATIONS)
     after = evaluate_items(Detector.load(train(cfg)), items)
     print(f"top-1 on 12 unseen demo images: untrained {before:.2f}, trained {after.accuracy:.2f}")

@@ -64,7 +64,7 @@ def test_predict_on_a_cornell_folder_needs_no_other_argument(cornell_root, tmp_p
 
 
 def test_the_shipped_model_does_well_on_images_it_never_trained_on(shipped, cornell_root, tmp_path):
-    """Floors, not only the card's figures: 30 new demo scenes (the card's 90.0 %) and folder
+    """Floors, not only the card's figures: 30 new demo scenes (the card's 100.0 %) and folder
     01's 10 validation images (10 of 10 for the model shipped)."""
     from grasp_viz.demo import generate
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from grasp_viz import verify
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
 from grasp_viz.data import cornell_items, image_hash
@@ -58,17 +59,17 @@ def test_split_ids_without_a_fold_trains_on_all_but_validation():
 
 def test_learning_rate_schedule_by_hand():
     assert TrainConfig().schedule == "cosine"  # annealed by default
-    cfg = TrainConfig(lr=0.002, warmup=10, gamma=2e-4, iterations=1000, schedule="inverse")
+    cfg = TrainConfig(rerank=False, lr=0.002, warmup=10, gamma=2e-4, iterations=1000, schedule="inverse")
     assert get_lr(cfg, 0) == pytest.approx(0.0002)
     assert get_lr(cfg, 9) == pytest.approx(0.002)
     assert get_lr(cfg, 5000) == pytest.approx(0.002 / 2)  # 1 + 2e-4 * 5000 = 2
-    cosine = TrainConfig(lr=0.01, warmup=0, schedule="cosine", iterations=100)
+    cosine = TrainConfig(rerank=False, lr=0.01, warmup=0, schedule="cosine", iterations=100)
     assert get_lr(cosine, 50) == pytest.approx(0.005) and get_lr(cosine, 0) == pytest.approx(0.01)
 
 
 def test_a_few_steps_write_a_checkpoint_that_resumes(tmp_path):
     # cosine: its lr once came back as a numpy float, which a weights_only load refuses
-    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, warmup=1, pretrained=None, schedule="cosine",
+    cfg = TrainConfig(rerank=False, iterations=2, batch_size=2, eval_every=2, warmup=1, pretrained=None, schedule="cosine",
                       out=tmp_path, progress=False, val_fraction=0.1)
     best = train(cfg)
     checkpoint = torch.load(tmp_path / "last.pt", weights_only=True)
@@ -88,7 +89,7 @@ def test_a_few_steps_write_a_checkpoint_that_resumes(tmp_path):
 
 
 def test_a_run_records_its_machine_and_a_resume_on_another_says_it_will_not_repeat(tmp_path, capsys):
-    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
+    cfg = TrainConfig(rerank=False, iterations=2, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
                       progress=False, val_fraction=0, threads=1)
     train(cfg)
     checkpoint = torch.load(tmp_path / "last.pt", weights_only=True)
@@ -112,7 +113,7 @@ def test_a_run_records_its_machine_and_a_resume_on_another_says_it_will_not_repe
 
 
 def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path, monkeypatch):
-    cfg = TrainConfig(iterations=4, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path / "whole",
+    cfg = TrainConfig(rerank=False, iterations=4, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path / "whole",
                       progress=False, val_fraction=0.1, ema=0.5)
     train(cfg)
     whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
@@ -143,7 +144,7 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path, m
 
 
 def test_resume_with_nothing_left_to_train_is_refused(tmp_path):
-    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path,
+    cfg = TrainConfig(rerank=False, iterations=2, batch_size=2, eval_every=2, warmup=1, pretrained=None, out=tmp_path,
                       progress=False, val_fraction=0)
     train(cfg)
     for iterations in (1, 2):
@@ -154,7 +155,7 @@ def test_resume_with_nothing_left_to_train_is_refused(tmp_path):
 
 def test_train_seed_changes_training_but_not_the_split(tmp_path):
     def run(out, **changes):
-        cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path / out,
+        cfg = TrainConfig(rerank=False, iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path / out,
                           progress=False, val_fraction=0.2, fold=0, **changes)
         train(cfg)
         return torch.load(tmp_path / out / "last.pt", weights_only=True)
@@ -167,7 +168,7 @@ def test_train_seed_changes_training_but_not_the_split(tmp_path):
 
 def test_a_validation_tie_keeps_the_later_step(tmp_path):
     # untrained heads score 0 on every validation: each evaluation ties with the one before
-    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
+    cfg = TrainConfig(rerank=False, iterations=3, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
                       progress=False, val_fraction=0.1)
     best = train(cfg)
     vals = [h["val"] for h in torch.load(tmp_path / "last.pt", weights_only=True)["history"]]
@@ -176,7 +177,7 @@ def test_a_validation_tie_keeps_the_later_step(tmp_path):
 
 
 def test_best_checkpoint_history_includes_its_own_step(tmp_path):
-    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
+    cfg = TrainConfig(rerank=False, iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=tmp_path,
                       progress=False, val_fraction=0.1)
     history = torch.load(train(cfg), weights_only=True)["history"]
     assert [h["step"] for h in history] == [1] and "val" in history[0]
@@ -200,7 +201,7 @@ def test_divergence_stops_training_and_keeps_the_checkpoints(diverge, why, tmp_p
     out.mkdir()
     for name in ("best.pt", "last.pt"):  # an earlier run's good checkpoints
         (out / name).write_bytes(b"good")
-    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=out,
+    cfg = TrainConfig(rerank=False, iterations=3, batch_size=2, eval_every=1, warmup=1, pretrained=None, out=out,
                       progress=False, val_fraction=0.1, **diverge(tmp_path))
     with pytest.raises(ValueError, match=f"^training diverged at step 1: {why}"):
         train(cfg)
@@ -210,7 +211,7 @@ def test_divergence_stops_training_and_keeps_the_checkpoints(diverge, why, tmp_p
 @pytest.mark.parametrize("name", ["iterations", "batch_size", "eval_every"])
 def test_counts_below_one_are_refused_up_front(name, tmp_path):
     # 0 iterations saved no history (IndexError), eval_every=0 divided by zero, batch_size=0 had range() fail
-    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, pretrained=None, out=tmp_path, progress=False)
+    cfg = TrainConfig(rerank=False, iterations=1, batch_size=2, eval_every=1, pretrained=None, out=tmp_path, progress=False)
     setattr(cfg, name, 0)
     with pytest.raises(ValueError, match=f"^{name} must be at least 1, not 0$"):
         train(cfg)
@@ -219,7 +220,7 @@ def test_counts_below_one_are_refused_up_front(name, tmp_path):
 
 def test_a_labels_directory_that_does_not_exist_is_refused_up_front(tmp_path):
     # a mistyped --labels trained silently on the dataset's own labels, minutes later
-    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, pretrained=None, out=tmp_path / "run",
+    cfg = TrainConfig(rerank=False, iterations=1, batch_size=2, eval_every=1, pretrained=None, out=tmp_path / "run",
                       progress=False, labels=tmp_path / "nowhere")
     with pytest.raises(ValueError, match="^--labels .*nowhere: no such directory"):
         train(cfg)
@@ -228,7 +229,7 @@ def test_a_labels_directory_that_does_not_exist_is_refused_up_front(tmp_path):
 
 def test_a_fine_tune_lists_the_images_its_init_trained_on_too(tmp_path):
     # it listed only its own: eval and cv took its init's training images for unseen ones
-    cfg = TrainConfig(iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, val_fraction=0,
+    cfg = TrainConfig(rerank=False, iterations=1, batch_size=2, eval_every=1, warmup=1, pretrained=None, val_fraction=0,
                       split="image", progress=False)
     train(replace(cfg, fold=0, out=tmp_path / "a"))  # trains on folds 1-4
     train(replace(cfg, fold=1, out=tmp_path / "b", init=tmp_path / "a" / "last.pt"))  # on folds 0, 2-4
@@ -245,7 +246,7 @@ def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at
     # decay 0 averages nothing away: the last weights; decay 1 keeps its first update, a copy of
     # the weights after step 1 (torch's EMA starts from a copy). ema must be > 0 to be on, so
     # decay 0 is tested as 1e-12.
-    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=3, warmup=1, pretrained=None, out=tmp_path / "run",
+    cfg = TrainConfig(rerank=False, iterations=3, batch_size=2, eval_every=3, warmup=1, pretrained=None, out=tmp_path / "run",
                       progress=False, val_fraction=0.1, ema=decay or 1e-12)
     train(cfg)
     ema = torch.load(tmp_path / "run" / "ema.pt", weights_only=True)["state_dict"]
@@ -264,32 +265,46 @@ def test_the_weight_average_is_the_last_weights_at_decay_0_and_the_first_step_at
         torch.load(tmp_path / "run" / "ema.pt", weights_only=True)["metrics"]["val_top1"])
 
 
-def test_training_fits_the_reranker_on_its_full_images_into_every_checkpoint(tmp_path, capsys):
+def test_training_fits_the_reranker_and_verifier_on_its_full_images_into_every_checkpoint(tmp_path, capsys):
     # from the shipped weights at lr ~0: candidates that pass the metric, so the fit has both labels
     cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, warmup=1, init=DEFAULT_CHECKPOINT, lr=1e-12,
                       out=tmp_path / "run", progress=False, val_fraction=0.3, ema=0.5)
     kept = train(cfg)
-    assert "re-ranker fitted on the 20 full training images into best.pt, last.pt, ema.pt" in capsys.readouterr().out
+    assert ("re-ranker and verifier fitted on the 20 full training images into best.pt, last.pt, ema.pt"
+            in capsys.readouterr().out)
     items = cornell_items(open_cornell(DEMO_ROOT), Detector.load(kept).meta["ids"]["train"])
-    for name in ("best.pt", "last.pt", "ema.pt"):
-        path = tmp_path / "run" / name
-        # the fit on the model's own candidates of its training images, as rerank.fit_on makes it
-        assert Detector.load(path).reranker.to_json() == fit_on(Detector.load(path, rerank=False), items).to_json(), name
-    assert "reranker" not in Detector.load(kept).meta  # read into Detector.reranker, not shown as metadata
+    files = {name: torch.load(tmp_path / "run" / name, weights_only=True) for name in ("best.pt", "last.pt", "ema.pt")}
+    for name in files:
+        # the re-ranker's fit on the model's own candidates of its training images, as fit_on makes it
+        network = Detector.load(tmp_path / "run" / name, rerank=False)
+        assert files[name]["reranker"] == fit_on(network, items).to_json(), name
+    # the verifier's (a minute of CPU each: last.pt's here; best.pt has the same weights, one fit
+    # serves both; ema.pt's weights differ, and so does its verifier)
+    again = verify.fit_on(Detector.load(tmp_path / "run" / "last.pt", rerank=False), items).state_dict()
+    assert all(torch.equal(files["last.pt"]["verifier"][k], v) for k, v in again.items())
+    assert all(torch.equal(files["best.pt"]["state_dict"][k], v) for k, v in files["last.pt"]["state_dict"].items())
+    assert all(torch.equal(files["best.pt"]["verifier"][k], v) for k, v in again.items())
+    assert not all(torch.equal(files["ema.pt"]["verifier"][k], v) for k, v in again.items())
+    assert not {"reranker", "verifier"} & Detector.load(kept).meta.keys()  # read into the Detector, not metadata
     # killed while it fitted: the next call of the same run fits what is missing, and only that
     fitted = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     torch.save({k: v for k, v in fitted.items() if k != "reranker"}, tmp_path / "run" / "last.pt")
     assert train_or_resume(cfg) == kept
-    assert "kept, not retrained\nre-ranker fitted on the 20 full training images into last.pt\n" in capsys.readouterr().out
-    assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["reranker"] == fitted["reranker"]
+    assert ("kept, not retrained\nre-ranker and verifier fitted on the 20 full training images into last.pt\n"
+            in capsys.readouterr().out)
+    refitted = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert refitted["reranker"] == fitted["reranker"]
+    assert all(torch.equal(refitted["verifier"][k], v) for k, v in fitted["verifier"].items())
     train(replace(cfg, out=tmp_path / "plain", rerank=False, ema=0.0))
-    assert all(Detector.load(tmp_path / "plain" / name).reranker is None for name in ("best.pt", "last.pt"))
+    for name in ("best.pt", "last.pt"):
+        plain = Detector.load(tmp_path / "plain" / name)
+        assert plain.reranker is None and plain.verifier is None
 
 
 def test_the_ignore_band_is_wired_into_training(tmp_path):
     counts = {}
     for on in (False, True):
-        cfg = TrainConfig(iterations=3, batch_size=4, eval_every=3, warmup=1, pretrained=None, out=tmp_path / str(on),
+        cfg = TrainConfig(rerank=False, iterations=3, batch_size=4, eval_every=3, warmup=1, pretrained=None, out=tmp_path / str(on),
                           progress=False, val_fraction=0, ignore_correct=on)
         train(cfg)
         history = torch.load(tmp_path / str(on) / "last.pt", weights_only=True)["history"]
@@ -303,7 +318,7 @@ def test_the_ranking_term_is_wired_into_training(tmp_path):
 
     histories = {}
     for weight in ("0", "2.5"):
-        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+        assert main(["train", "--no-rerank", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
                      "--val-fraction", "0", "--no-progress", "--rank-loss", weight,
                      "--out", str(tmp_path / weight)]) == 0
         last = torch.load(tmp_path / weight / "last.pt", weights_only=True)
@@ -320,7 +335,7 @@ def test_the_quality_target_is_wired_into_training(tmp_path):
 
     histories = {}
     for name, flag in (("paper", []), ("quality", ["--quality-target"])):
-        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+        assert main(["train", "--no-rerank", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
                      "--val-fraction", "0", "--no-progress", *flag, "--out", str(tmp_path / name)]) == 0
         last = torch.load(tmp_path / name / "last.pt", weights_only=True)
         assert last["config"]["quality_target"] is (name == "quality")
@@ -339,7 +354,7 @@ def test_extra_positives_are_wired_into_training(option, near, most, tmp_path):
 
     counts = {}
     for value in (0, near):
-        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+        assert main(["train", "--no-rerank", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
                      "--val-fraction", "0", "--no-progress", "--" + option.replace("_", "-"), str(value),
                      "--out", str(tmp_path / str(value))]) == 0
         last = torch.load(tmp_path / str(value) / "last.pt", weights_only=True)
@@ -356,7 +371,7 @@ def test_frozen_batch_norms_keep_their_start_through_training_and_validation(tmp
     # shift 0. Validating after each step puts the model through eval and back twice.
     for frozen in (False, True):
         out = tmp_path / str(frozen)
-        assert main(["train", "--iterations", "3", "--batch-size", "2", "--eval-every", "1", "--no-pretrained",
+        assert main(["train", "--no-rerank", "--iterations", "3", "--batch-size", "2", "--eval-every", "1", "--no-pretrained",
                      "--val-fraction", "0.2", "--no-progress", "--out", str(out)] + ["--freeze-bn"] * frozen) == 0
         last = torch.load(out / "last.pt", weights_only=True)
         assert last["config"]["freeze_bn"] is frozen and len(last["history"]) == 3
@@ -386,7 +401,7 @@ def test_batches_take_the_chosen_share_of_full_images():
     assert all(sum(v < 3 for v in batch) == 2 for batch in seen)  # 2 of 4 from the 3 full images
     assert {v for batch in seen for v in batch} == set(range(10))  # every image of both pools comes up
     with pytest.raises(ValueError, match="images on both sides"):
-        train(TrainConfig(iterations=1, batch_size=2, pretrained=None, progress=False, full_share=0.5))
+        train(TrainConfig(rerank=False, iterations=1, batch_size=2, pretrained=None, progress=False, full_share=0.5))
 
 
 def test_two_processes_train_in_step_and_rank_0_writes_the_checkpoint(tmp_path):
@@ -395,7 +410,7 @@ def test_two_processes_train_in_step_and_rank_0_writes_the_checkpoint(tmp_path):
 
     out = tmp_path / "ddp"
     run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "grasp_viz.cli",
-                          "train", "--iterations", "3", "--batch-size", "2", "--eval-every", "3", "--no-pretrained",
+                          "train", "--no-rerank", "--iterations", "3", "--batch-size", "2", "--eval-every", "3", "--no-pretrained",
                           "--threads", "1", "--no-progress", "--val-fraction", "0", "--out", str(out),
                           "--log-file", str(tmp_path / "log.jsonl")],
                          capture_output=True, text=True, timeout=300)
@@ -413,7 +428,7 @@ def test_the_regression_form_is_wired_into_training(tmp_path):
 
     histories = {}
     for name, flags in (("paper", []), ("code", ["--reg-weight", "2", "--target-std", "0.1", "0.1", "0.2", "0.2", "0.1"])):
-        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+        assert main(["train", "--no-rerank", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
                      "--val-fraction", "0", "--no-progress", *flags, "--out", str(tmp_path / name)]) == 0
         last = torch.load(tmp_path / name / "last.pt", weights_only=True)
         histories[name] = last["history"]
@@ -424,7 +439,7 @@ def test_the_regression_form_is_wired_into_training(tmp_path):
     assert code["cls"] == pytest.approx(paper["cls"]) and code["reg"] > 2 * paper["reg"]
     assert code["loss"] == pytest.approx(code["cls"] + 2 * code["reg"])
     with pytest.raises(ValueError, match="--target-std 5 positive numbers"):
-        train(TrainConfig(iterations=1, pretrained=None, target_std=(0.1, 0.1, 0.2, 0.2, 0.0), out=tmp_path / "bad"))
+        train(TrainConfig(rerank=False, iterations=1, pretrained=None, target_std=(0.1, 0.1, 0.2, 0.2, 0.0), out=tmp_path / "bad"))
 
 
 def test_nearby_targets_are_wired_into_training(tmp_path):
@@ -432,7 +447,7 @@ def test_nearby_targets_are_wired_into_training(tmp_path):
 
     histories = {}
     for name, flags in (("paper", []), ("nearby", ["--nearby-radius", "32"])):
-        assert main(["train", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
+        assert main(["train", "--no-rerank", "--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--no-pretrained",
                      "--val-fraction", "0", "--no-progress", *flags, "--out", str(tmp_path / name)]) == 0
         last = torch.load(tmp_path / name / "last.pt", weights_only=True)
         histories[name] = last["history"]
@@ -442,7 +457,7 @@ def test_nearby_targets_are_wired_into_training(tmp_path):
     paper, nearby = histories["paper"][0], histories["nearby"][0]
     assert nearby["cls"] == pytest.approx(paper["cls"]) and nearby["reg"] < 0.99 * paper["reg"]
     with pytest.raises(ValueError, match="--nearby-radius must be 0 or more px"):
-        train(TrainConfig(iterations=1, pretrained=None, nearby_radius=-1.0, out=tmp_path / "bad"))
+        train(TrainConfig(rerank=False, iterations=1, pretrained=None, nearby_radius=-1.0, out=tmp_path / "bad"))
 
 
 def test_output_stride_16_trains_loads_and_fine_tunes_from_stride_32(tmp_path):
@@ -450,9 +465,9 @@ def test_output_stride_16_trains_loads_and_fine_tunes_from_stride_32(tmp_path):
 
     common = ["--iterations", "2", "--batch-size", "2", "--eval-every", "2", "--val-fraction", "0", "--no-progress",
               "--no-rerank"]
-    assert main(["train", *common, "--no-pretrained", "--out", str(tmp_path / "coarse")]) == 0
+    assert main(["train", "--no-rerank", *common, "--no-pretrained", "--out", str(tmp_path / "coarse")]) == 0
     # the same weights' shapes: a stride-32 run starts a stride-16 one (the recipe's second phase)
-    assert main(["train", *common, "--output-stride", "16", "--init", str(tmp_path / "coarse" / "last.pt"),
+    assert main(["train", "--no-rerank", *common, "--output-stride", "16", "--init", str(tmp_path / "coarse" / "last.pt"),
                  "--out", str(tmp_path / "fine")]) == 0
     detector = Detector.load(tmp_path / "fine" / "last.pt")
     assert detector.anchors.stride == detector.model.stride == 16

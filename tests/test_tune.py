@@ -14,7 +14,7 @@ IDS = open_cornell(DEMO_ROOT).ids  # 30 images: folds of 6, training sides of 24
 
 
 def base(tmp_path):
-    return TrainConfig(iterations=2, batch_size=2, warmup=1, pretrained=None, out=tmp_path, progress=False)
+    return TrainConfig(rerank=False, iterations=2, batch_size=2, warmup=1, pretrained=None, out=tmp_path, progress=False)
 
 
 def test_attempts_score_validation_parts_only_and_resume(tmp_path, monkeypatch):

@@ -227,7 +227,9 @@ def test_retrain_progress_says_step_elapsed_and_time_left():
 
     assert retrain_progress(40, 150, 32.0) == "step 40 / 150 · 0:32 elapsed · about 1:28 left"  # 32/40 s a step
     assert retrain_progress(0, 150, 3.0) == "step 0 / 150 · 0:03 elapsed · time left: after the first step"
-    assert retrain_progress(150, 150, 125.0) == "step 150 / 150 · 2:05 elapsed · about 0:00 left"
+    assert retrain_progress(149, 150, 124.0) == "step 149 / 150 · 2:04 elapsed · about 0:01 left"
+    # the steps done, the run fits the re-ranker and verifier before it ends
+    assert retrain_progress(150, 150, 125.0) == "step 150 / 150 · 2:05 elapsed · fitting the re-ranker and verifier"
 
 
 def test_bar_outline_draws_each_bin_as_a_bar():

@@ -301,8 +301,8 @@ class Detector:
         return (self.reranker is not None or self.verifier is not None) and not self.tta and not full_image
 
     def order_notice(self, full_image: bool = False) -> str | None:
-        """The line ``eval`` and ``serve`` tell the user where the re-ranker orders this input's
-        predictions (``ranked_input``); ``None`` where the paper's order by score stands."""
+        """The line ``eval`` and ``serve`` tell the user where the re-ranker and verifier order
+        this input's predictions (``ranked_input``); ``None`` where the paper's order by score stands."""
         if not self.ranked_input(full_image):
             return None
         stages = [f"its re-ranker orders each image's {K} best candidates"] * (self.reranker is not None) \

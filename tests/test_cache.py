@@ -19,6 +19,7 @@ from grasp_viz.detector import Detector
 from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.rerank import FEATURES, Reranker
+from grasp_viz.verify import VerifierNet
 from grasp_viz.session import Session, open_entries
 
 IDS = ("pcd0000", "pcd0003", "pcd0006")
@@ -95,6 +96,11 @@ def test_a_hit_holds_the_reranked_order_of_the_fresh_run_and_reranks_nothing(det
     plain = PredictionCache(tmp_path / "cache", detector, full_image=False)
     other = replace(reranked, reranker=replace(reranked.reranker, weights=-reranked.reranker.weights))
     assert len({cache.folder, plain.folder, PredictionCache(tmp_path / "cache", other, False).folder}) == 3
+    # so are the same weights and re-ranker with a verifier, and with another verifier
+    torch.manual_seed(0)
+    verified = [replace(reranked, verifier=VerifierNet().eval()) for _ in range(2)]
+    hashes = {model_hash(reranked), *(model_hash(v) for v in verified)}
+    assert len(hashes) == 3 and model_hash(verified[0]) == model_hash(replace(verified[0]))
     assert plain.load(root / "pcd0000r.png") is None
     path = cache._where(root / "pcd0000r.png")[0]
     arrays = dict(np.load(path))

@@ -461,9 +461,10 @@ def add_rerankers(cfg: TrainConfig, items: list | None = None) -> None:
         if "reranker" not in checkpoint:
             checkpoint["reranker"] = same[1] if same is not None else fit_on(detector, items).to_json()
         if "verifier" not in checkpoint:
-            checkpoint["verifier"] = same[2] if same is not None else \
-                fit_verifier(detector, items, cfg.train_seed or 0).state_dict()
-        fitted.append((state, checkpoint["reranker"], checkpoint["verifier"]))
+            verifier = same[2] if same is not None else fit_verifier(detector, items, cfg.train_seed or 0)
+            if verifier is not None:  # None: no item has a label to jitter
+                checkpoint["verifier"] = verifier if same is not None else verifier.state_dict()
+        fitted.append((state, checkpoint["reranker"], checkpoint.get("verifier")))
         write_checkpoint(checkpoint, path)
     print(f"re-ranker and verifier fitted on the {len(items)} full training images into "
           f"{', '.join(path.name for path, _ in missing)}", flush=True)

@@ -7,7 +7,7 @@ import torch
 from grasp_viz import verify
 from grasp_viz.anchors import AnchorConfig
 from grasp_viz.cornell import open_cornell
-from grasp_viz.data import cornell_items, image_hash
+from grasp_viz.data import Item, cornell_items, image_hash
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector, checkpoint_dict
 from grasp_viz.loss import fcgn_loss
@@ -15,7 +15,7 @@ from grasp_viz.network import FCGN
 from grasp_viz.paths import DEMO_ROOT
 from grasp_viz.rerank import fit_on
 from grasp_viz.splits import image_folds, object_folds, read_object_map
-from grasp_viz.train import TrainConfig, get_lr, split_ids, train, train_or_resume
+from grasp_viz.train import TrainConfig, add_rerankers, get_lr, split_ids, train, train_or_resume
 
 IDS = open_cornell(DEMO_ROOT).ids
 OBJECTS = read_object_map(DEMO_ROOT / "objects.txt")
@@ -477,3 +477,16 @@ def test_output_stride_16_trains_loads_and_fine_tunes_from_stride_32(tmp_path):
     assert sorted(set(detector.anchors.anchors((20, 20))[:, 0].tolist()))[:3] == [8.0, 24.0, 40.0]
     coarse = Detector.load(tmp_path / "coarse" / "last.pt")
     assert coarse.anchors.stride == 32 and coarse.predict(np.zeros((480, 640, 3), np.uint8)).grid == (10, 10)
+
+
+def test_images_without_labels_get_a_reranker_and_no_verifier_not_a_crash(tmp_path):
+    # e.g. a labels directory where every training image's grasps were deleted: nothing to jitter
+    torch.manual_seed(0)
+    model = FCGN("mobilenet_v2").eval()
+    torch.save(checkpoint_dict(model, AnchorConfig()), tmp_path / "last.pt")
+    image = open_cornell(DEMO_ROOT).load_image("pcd0000")
+    items = [Item("a", image, np.zeros((0, 5))), Item("b", image, np.zeros((0, 5)))]
+    add_rerankers(TrainConfig(out=tmp_path), items)
+    saved = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert "reranker" in saved and "verifier" not in saved
+    assert Detector.load(tmp_path / "last.pt").verifier is None

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from grasp_viz.geometry import directions, normalize_angle
 from grasp_viz.metric import is_correct
 
 PATCH = 48  # patch pixels per side
@@ -57,9 +58,7 @@ def patches(image: np.ndarray, grasps: np.ndarray) -> np.ndarray:
     out = np.empty((len(grasps), 4, PATCH, PATCH), np.float32)
     scale = SPAN / PATCH  # image pixels per patch pixel
     offsets = (np.arange(PATCH) - (PATCH - 1) / 2) * scale  # patch pixel centres, image pixels from the box centre
-    for n, (x, y, w, h, theta) in enumerate(grasps):
-        t = math.radians(theta)
-        u, v = np.array([math.cos(t), -math.sin(t)]), np.array([math.sin(t), math.cos(t)])
+    for n, ((x, y, w, h, _), u, v) in enumerate(zip(grasps, *directions(grasps))):
         origin = np.array([x, y]) - (PATCH - 1) / 2 * scale * (u + v)  # patch pixel (0, 0)
         to_image = np.column_stack([scale * u, scale * v, origin])  # patch (col, row, 1) -> image (x, y)
         rgb = cv2.warpAffine(image, to_image, (PATCH, PATCH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
@@ -81,7 +80,7 @@ def jitter(gts: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     boxes[:, 0] += along_u * np.cos(t) + along_v * np.sin(t)
     boxes[:, 1] += -along_u * np.sin(t) + along_v * np.cos(t)
     boxes[:, 2:4] *= np.exp(rng.normal(0.0, LOG_SCALE, (n, 2)))
-    boxes[:, 4] = (boxes[:, 4] + rng.uniform(-TURN_DEG, TURN_DEG, n) + 90.0) % 180.0 - 90.0
+    boxes[:, 4] = normalize_angle(boxes[:, 4] + rng.uniform(-TURN_DEG, TURN_DEG, n))
     return boxes
 
 

@@ -185,6 +185,9 @@ class Detector:
     # (``network.fused``; it takes uint8 pixels), taken when the detector is made; a model whose
     # weights change later needs a new Detector.
     net: torch.nn.Module = field(init=False, repr=False, compare=False)
+    # What predict runs for ``verifier``: the same, its batch norms folded, channels-last as its
+    # patches come (``verify.patches``); a third of its time (bench figure 1e).
+    verifier_net: torch.nn.Module | None = field(init=False, repr=False, compare=False)
     # ``frame`` per (H, W, full_image): the same for every image of a size.
     _frames: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
@@ -192,6 +195,8 @@ class Detector:
         if self.anchors.stride != self.model.stride:  # the anchors' cells would not be the feature map's
             raise ValueError(f"the anchors' stride is {self.anchors.stride} px, the network's {self.model.stride}")
         self.net = fused(self.model)
+        self.verifier_net = None if self.verifier is None else \
+            fused(self.verifier).to(memory_format=torch.channels_last)
 
     @classmethod
     def load(cls, path: str | Path | None = None, device: str = "cpu", tta: bool = False,
@@ -290,7 +295,7 @@ class Detector:
             ranked = prediction.score_order()[:K] if self.reranker is None else \
                 rerank(prediction, image.shape[:2], self.reranker)
             if self.verifier is not None:
-                ranked = verified(prediction, image, self.verifier, ranked)
+                ranked = verified(prediction, image, self.verifier_net, ranked)
             prediction = replace(prediction, ranked=ranked)
         return prediction
 

@@ -364,10 +364,11 @@ class PixelConv(nn.Module):
 
 
 def fused(model: nn.Module) -> nn.Module:
-    """An inference copy of ``model``, in eval mode; for an ``FCGN``: its backbone with each
-    batch norm folded into the convolution before it (torch.fx) and the input normalisation
-    into the first (``PixelConv``: it takes uint8 pixels), in the weights' memory layout, and its
-    heads run as one matrix product (``conv3x3_matrix``, bench figure 1d).
+    """An inference copy of ``model``, in eval mode and in the weights' memory layout, with each
+    batch norm folded into the convolution before it (torch.fx: the module must trace); for an ``FCGN``, that of its
+    backbone, the input normalisation folded into the first convolution (``PixelConv``: it
+    takes uint8 pixels) and its heads run as one matrix product (``conv3x3_matrix``, bench
+    figure 1d).
 
     The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in about
     0.6x the backbone's CPU time (MobileNetV2, one 320 px image, 2 threads: 13.6 against 22.5 ms,
@@ -377,19 +378,22 @@ def fused(model: nn.Module) -> nn.Module:
         warnings.simplefilter("ignore", DeprecationWarning)
         from torch.fx.experimental.optimization import fuse
     net = copy.deepcopy(model).eval()
-    if isinstance(net, FCGN):
-        conv = next(p for p in net.backbone.parameters() if p.ndim == 4)
-        channels_last = conv.is_contiguous(memory_format=torch.channels_last)
-        backbone = fuse(net.backbone)
-        # The input's one user is the first convolution (conv1, features.0.0): it normalises.
-        (user,) = next(n for n in backbone.graph.nodes if n.op == "placeholder").users
-        parent, _, name = user.target.rpartition(".")
-        with torch.no_grad():
-            setattr(backbone.get_submodule(parent), name, PixelConv(backbone.get_submodule(user.target), net.mean, net.std))
-            net.heads_matrix = conv3x3_matrix(torch.cat([net.reg_head.weight, net.cls_head.weight]))
-            net.heads_bias = torch.cat([net.reg_head.bias, net.cls_head.bias])
-        net.backbone = backbone.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-        net.mean = net.std = None
+    conv = next((p for p in net.parameters() if p.ndim == 4), None)
+    layout = torch.channels_last if conv is not None and conv.is_contiguous(memory_format=torch.channels_last) \
+        else torch.contiguous_format
+    if not isinstance(net, FCGN):  # a verifier (verify.py); a test's stand-in without batch norm, as it is
+        has_norm = any(isinstance(m, nn.BatchNorm2d) for m in net.modules())
+        return (fuse(net) if has_norm else net).to(memory_format=layout)
+    backbone = fuse(net.backbone)
+    # The input's one user is the first convolution (conv1, features.0.0): it normalises.
+    (user,) = next(n for n in backbone.graph.nodes if n.op == "placeholder").users
+    parent, _, name = user.target.rpartition(".")
+    with torch.no_grad():
+        setattr(backbone.get_submodule(parent), name, PixelConv(backbone.get_submodule(user.target), net.mean, net.std))
+        net.heads_matrix = conv3x3_matrix(torch.cat([net.reg_head.weight, net.cls_head.weight]))
+        net.heads_bias = torch.cat([net.reg_head.bias, net.cls_head.bias])
+    net.backbone = backbone.to(memory_format=layout)
+    net.mean = net.std = None
     return net
 
 

@@ -52,10 +52,11 @@ def patches(image: np.ndarray, grasps: np.ndarray) -> np.ndarray:
         grasps: ``(N, 5)`` in its pixels.
     Returns:
         ``(N, 4, PATCH, PATCH)`` float32: RGB / 255 - 0.5 (pixels beyond the image repeat its
-        border) and the box, +0.5 inside and -0.5 outside.
+        border) and the box, +0.5 inside and -0.5 outside; in channels-last memory (a view of
+        ``(N, PATCH, PATCH, 4)``, as ``cv2`` writes pixels and the inference copy runs fastest).
     """
     grasps = np.asarray(grasps, np.float64).reshape(-1, 5)
-    out = np.empty((len(grasps), 4, PATCH, PATCH), np.float32)
+    out = np.empty((len(grasps), PATCH, PATCH, 4), np.float32).transpose(0, 3, 1, 2)
     scale = SPAN / PATCH  # image pixels per patch pixel
     offsets = (np.arange(PATCH) - (PATCH - 1) / 2) * scale  # patch pixel centres, image pixels from the box centre
     for n, ((x, y, w, h, _), u, v) in enumerate(zip(grasps, *directions(grasps))):
@@ -63,7 +64,7 @@ def patches(image: np.ndarray, grasps: np.ndarray) -> np.ndarray:
         to_image = np.column_stack([scale * u, scale * v, origin])  # patch (col, row, 1) -> image (x, y)
         rgb = cv2.warpAffine(image, to_image, (PATCH, PATCH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_REPLICATE)
-        out[n, :3] = rgb.transpose(2, 0, 1) / np.float32(255) - np.float32(0.5)
+        out[n, :3] = rgb.transpose(2, 0, 1) / np.float32(255) - np.float32(0.5)  # a copy in memory order
         out[n, 3] = ((np.abs(offsets)[None, :] <= w / 2) & (np.abs(offsets)[:, None] <= h / 2)) - np.float32(0.5)
     return out
 
@@ -108,10 +109,12 @@ def fit(x: np.ndarray, y: np.ndarray, seed: int = 0) -> VerifierNet:
     caller's random state is left as it was. Returns the net in eval mode, on the CPU."""
     if len(x) != len(y) or not len(x):
         raise ValueError(f"expected patches with one label each, got {len(x)} and {len(y)}")
-    x, y = torch.from_numpy(np.ascontiguousarray(x, np.float32)), torch.from_numpy(np.asarray(y, np.float32))
+    # channels-last: about 0.6x the time of a pass in the default layout (max pooling, mostly)
+    x = torch.from_numpy(np.asarray(x, np.float32)).contiguous(memory_format=torch.channels_last)
+    y = torch.from_numpy(np.asarray(y, np.float32))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        net = VerifierNet()
+        net = VerifierNet().to(memory_format=torch.channels_last)
         optimizer = torch.optim.AdamW(net.parameters(), LR, weight_decay=WEIGHT_DECAY)
         per_epoch = math.ceil(len(x) / BATCH)
         schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, LR, total_steps=EPOCHS * per_epoch)

@@ -170,10 +170,11 @@ def test_a_checkpoints_verifier_sorts_the_three_best_of_the_reranked_order_by_th
     expected = narrowest[:3][np.argsort(-logits, kind="stable")].tolist() + narrowest[3:].tolist()
     assert loaded.predict(image).ranked.tolist() == expected
 
-    def smallest(x):  # a stand-in verifier: the smaller the drawn box, the higher the logit
-        return -x[:, 3].mean((1, 2))
+    class Smallest(torch.nn.Module):  # a stand-in verifier: the smaller the drawn box, the higher the logit
+        def forward(self, x):
+            return -x[:, 3].mean((1, 2))
 
-    both = replace(loaded, verifier=smallest)
+    both = replace(loaded, verifier=Smallest())
     ranked = both.predict(image)
     head = narrowest[:3]
     area = plain.grasps[head, 2] * plain.grasps[head, 3]

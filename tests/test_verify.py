@@ -4,6 +4,7 @@ import torch
 
 from grasp_viz.detector import Prediction
 from grasp_viz.metric import is_correct
+from grasp_viz.network import fused
 from grasp_viz.verify import (PATCH, PICK, SHIFT_PX, TURN_DEG, VerifierNet, fit, from_state, jitter, patches,
                               verified)
 
@@ -25,6 +26,26 @@ def test_a_patch_is_the_boxs_surroundings_turned_to_its_angle_with_the_box_drawn
     assert box.sum(axis=(1, 2)).tolist() == [80, 80]  # 20 x 4 patch pixels, as many at either angle
     assert box[0, 22:26, 14:34].all() and not box[0, 21].any() and not box[0, :, 13].any()
     assert set(np.unique(out[:, 3])) == {-0.5, 0.5}
+    # channels-last memory, as the inference copy runs (Detector.verifier_net)
+    assert torch.from_numpy(out).is_contiguous(memory_format=torch.channels_last) and not out.flags.c_contiguous
+
+
+def test_the_inference_copy_folds_the_batch_norms_and_gives_the_same_logits():
+    torch.manual_seed(0)
+    net = VerifierNet()
+    with torch.no_grad():  # batch norms that do something: statistics and affine of their own
+        for module in net.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.running_mean.uniform_(-0.5, 0.5), module.running_var.uniform_(0.5, 2.0)
+                module.weight.uniform_(0.5, 1.5), module.bias.uniform_(-0.2, 0.2)
+    net.eval()
+    fast = fused(net.to(memory_format=torch.channels_last))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in fast.parameters() if p.ndim == 4)
+    x = torch.from_numpy(patches(ramps(), [[120, 120, 40, 8, 0], [100, 130, 30, 20, 45], [60, 60, 50, 10, -80]]))
+    with torch.no_grad():
+        np.testing.assert_allclose(fast(x).numpy(), net(x).numpy(), rtol=0, atol=1e-6)
+        assert net(x).max() - net(x).min() > 1e-3  # logits a thousand times further apart
 
 
 def test_jittered_boxes_stay_within_the_jitter_of_a_label_and_some_pass_the_rule():

@@ -186,7 +186,7 @@ class Detector:
     # weights change later needs a new Detector.
     net: torch.nn.Module = field(init=False, repr=False, compare=False)
     # What predict runs for ``verifier``: the same, its batch norms folded, channels-last as its
-    # patches come (``verify.patches``); a third of its time (bench figure 1e).
+    # patches come (``verify.patches``); about 0.6 of its time after the network (model card, Speed).
     verifier_net: torch.nn.Module | None = field(init=False, repr=False, compare=False)
     # ``frame`` per (H, W, full_image): the same for every image of a size.
     _frames: dict = field(init=False, repr=False, compare=False, default_factory=dict)

@@ -365,10 +365,10 @@ class PixelConv(nn.Module):
 
 def fused(model: nn.Module) -> nn.Module:
     """An inference copy of ``model``, in eval mode and in the weights' memory layout, with each
-    batch norm folded into the convolution before it (torch.fx: the module must trace); for an ``FCGN``, that of its
-    backbone, the input normalisation folded into the first convolution (``PixelConv``: it
-    takes uint8 pixels) and its heads run as one matrix product (``conv3x3_matrix``, bench
-    figure 1d).
+    batch norm folded into the convolution before it (torch.fx: the module must trace); for an
+    ``FCGN``, those of its backbone, the input normalisation folded into the first convolution
+    (``PixelConv``: it takes uint8 pixels) and its heads run as one matrix product
+    (``conv3x3_matrix``, bench figure 1d).
 
     The same outputs to float rounding (2e-5 on features up to 6, the shipped model), in about
     0.6x the backbone's CPU time (MobileNetV2, one 320 px image, 2 threads: 13.6 against 22.5 ms,

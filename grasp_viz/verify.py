@@ -64,7 +64,7 @@ def patches(image: np.ndarray, grasps: np.ndarray) -> np.ndarray:
         to_image = np.column_stack([scale * u, scale * v, origin])  # patch (col, row, 1) -> image (x, y)
         rgb = cv2.warpAffine(image, to_image, (PATCH, PATCH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_REPLICATE)
-        out[n, :3] = rgb.transpose(2, 0, 1) / np.float32(255) - np.float32(0.5)  # a copy in memory order
+        out[n, :3] = rgb.transpose(2, 0, 1) / np.float32(255) - np.float32(0.5)  # (P, P, 3) into (P, P, 4) memory
         out[n, 3] = ((np.abs(offsets)[None, :] <= w / 2) & (np.abs(offsets)[:, None] <= h / 2)) - np.float32(0.5)
     return out
 
@@ -152,9 +152,10 @@ def fit_on(detector, items, seed: int = 0) -> VerifierNet | None:
 
 
 @torch.inference_mode()
-def verified(prediction, image: np.ndarray, net: VerifierNet, order: np.ndarray) -> np.ndarray:
+def verified(prediction, image: np.ndarray, net: nn.Module, order: np.ndarray) -> np.ndarray:
     """``order`` (candidate indices of a ``detector.Prediction``, best first) with its first
-    ``PICK`` sorted by ``net``'s logit, best first (ties keep ``order``); the rest as they were."""
+    ``PICK`` sorted by ``net``'s logit, best first (ties keep ``order``); the rest as they were.
+    ``net``: a ``VerifierNet`` or its inference copy (``Detector.verifier_net``)."""
     head = np.asarray(order[:PICK])
     if len(head) < 2:
         return np.asarray(order)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from dataclasses import fields
@@ -64,11 +65,26 @@ def cmd_cv(args: argparse.Namespace) -> None:
 
 def cmd_cv_rerank(args: argparse.Namespace) -> None:
     from grasp_viz.cornell import atomic_write_text
-    from grasp_viz.crossval import measure_reranker, reranker_pooled, reranker_report
+    from grasp_viz.crossval import VerifierLever, measure_reranker, reranker_pooled, reranker_report
 
+    lever = None
+    if args.verifier_crops is not None or args.pick is not None or args.rerank_weight:
+        from grasp_viz.verify import PICK
+
+        start = None
+        if args.verifier_crops is not None:
+            from grasp_viz.crops import crop_items, open_crops
+            from grasp_viz.verify import fit_crops
+
+            crops = open_crops(args.verifier_crops)
+            net = fit_crops(crop_items(crops))
+            if net is None:
+                raise ValueError(f"{args.verifier_crops}: no crop has a label: nothing to fit the crops' start on")
+            start = net.state_dict()
+        lever = VerifierLever(start, args.pick or PICK, args.rerank_weight)
     summaries = []
     for folder in args.folders:
-        summaries.append(measure_reranker(folder, args.dataset))
+        summaries.append(measure_reranker(folder, args.dataset, lever))
         atomic_write_text(folder / "rerank.json", json.dumps(summaries[-1], indent=1) + "\n")
     if len(summaries) == 1:
         print(json.dumps(summaries[0], indent=1) if args.json else reranker_report(summaries[0]))
@@ -215,6 +231,24 @@ def cmd_bench(args: argparse.Namespace) -> None:
         bench(args.dataset, args.checkpoint, args.repeats, args.threads, args.retrain, args.scale, args.score_limit)
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1."""
+    if not text.strip().lstrip("+").isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return int(text)
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
 def device_option(p) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when there is a GPU, else the CPU), cpu or cuda[:N]")
 
@@ -351,6 +385,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folders", type=Path, nargs="+", metavar="RUN",
                    help="grasp-viz cv output folders (RUN/fold<F>/last.pt)")
     p.add_argument("--dataset", required=True, help="the Cornell root the run was made on")
+    p.add_argument("--verifier-crops", type=Path, metavar="CROPS",
+                   help="a lever: a second verifier per fold, started from a fit on these augmented crops' labels, "
+                   "the two nets' logits averaged (paired against the shipped verifier; model card)")
+    p.add_argument("--pick", type=positive_int, metavar="K", help="a lever: the verifier picks among the K best")
+    p.add_argument("--rerank-weight", type=finite_float, default=0.0, metavar="B",
+                   help="a lever: B times the re-ranker's logit added to the verifier's")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_cv_rerank)
 

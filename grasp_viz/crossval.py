@@ -13,7 +13,8 @@ images B fixes and breaks, and an exact sign test over the discordant images
 
 ``measure_reranker`` (``grasp-viz cv-rerank RUN``) fits the re-ranker (``rerank.py``) and the
 verifier (``verify.py``) on each fold's training images and pairs the re-ranked top-1 with the
-plain one, and the verified with the re-ranked, the same way.
+plain one, and the verified with the re-ranked, the same way; with ``lever`` (``--verifier-crops``,
+``--pick``, ``--rerank-weight``) it also pairs a variant of the verifier's pick with the verified one.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ from grasp_viz.data import cornell_items, trained_count
 from grasp_viz.detector import Detector, read_checkpoint
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.metric import is_correct
-from grasp_viz.rerank import fit_on, rerank
-from grasp_viz.verify import fit_on as fit_verifier, verified
+from grasp_viz.rerank import fit_on, scored
+from grasp_viz.verify import PICK, fit, fitting_set, verified
 from grasp_viz.train import TrainConfig, saved_run, split_ids, train_or_resume
 
 
@@ -352,20 +353,38 @@ def pairs_report(runs: list[tuple[str, str, list[FoldPair]]], checkpoint: str = 
     return "\n".join(lines)
 
 
-def measure_reranker(run, dataset) -> dict:
+@dataclass(frozen=True)
+class VerifierLever:
+    """A variant of the verifier's pick that ``measure_reranker`` pairs with the shipped one
+    (``verify.verified``'s arguments): ``start``, a second net fitted on the same boxes from these
+    weights (``verify.fit_crops``'s), the two nets' logits averaged; the ``pick`` best; plus
+    ``weight`` times the re-ranker's logit."""
+
+    start: dict | None = None
+    pick: int = PICK
+    weight: float = 0.0
+
+    def describe(self) -> str:
+        return (("the mean of the verifier and one started from the crops' fit, " if self.start is not None
+                 else "the verifier, ") + f"among the {self.pick} best"
+                + (f", plus {self.weight:g} x the re-ranker's logit" if self.weight else ""))
+
+
+def measure_reranker(run, dataset, lever: VerifierLever | None = None) -> dict:
     """The re-ranker (``rerank.py``) and the verifier (``verify.py``) on a cross-validation
     ``run`` (``RUN/fold<F>/last.pt``, ``grasp-viz cv-rerank``): per fold, both fitted anew on
     the fold's own training images (the checkpoint's ``ids``) and scored on its validation and
     test images: the re-ranked top-1 against the plain one, and the verified top-1 (the
     verifier's pick among the re-ranked order's best) against the re-ranked one (what the
-    checkpoint holds of either is left out).
+    checkpoint holds of either is left out); with ``lever``, also its top-1 against the verified.
 
     Returns:
         ``{"folds": [{"fold", "weights", "test": part, "validation": part}], "test": total,
-        "validation": total}``; a part lists ``images``, ``plain``, ``reranked`` and ``verified``
-        (correct counts), ``fixed`` and ``broken`` (ids: re-ranked against plain),
-        ``verifier_fixed`` and ``verifier_broken`` (verified against re-ranked); a total is
-        ``reranker_total``'s.
+        "validation": total}`` (and ``"lever"``, its description); a part lists ``images``,
+        ``plain``, ``reranked`` and ``verified`` (correct counts), ``fixed`` and ``broken`` (ids:
+        re-ranked against plain), ``verifier_fixed`` and ``verifier_broken`` (verified against
+        re-ranked), and with ``lever`` ``lever`` (its count), ``lever_fixed`` and
+        ``lever_broken`` (against verified); a total is ``reranker_total``'s.
     """
     run = Path(run)
     paths = {int(p.parent.name[4:]): p for p in run.glob("fold*/last.pt") if p.parent.name[4:].isdigit()}
@@ -379,53 +398,84 @@ def measure_reranker(run, dataset) -> dict:
         if not ids or not ids.get("train"):
             raise ValueError(f"{path} lists no training images (ids): the re-ranker has nothing to fit on")
         train_items = cornell_items(data, ids["train"])
-        reranker, verifier = fit_on(detector, train_items), fit_verifier(detector, train_items)
+        reranker, fitting = fit_on(detector, train_items), fitting_set(detector, train_items)
+        # the same fitting boxes for the shipped verifier and the lever's second net: a paired draw
+        nets = [fit(*fitting)] if fitting is not None else []
+        if lever is not None and lever.start is not None and nets:
+            nets.append(fit(*fitting, start=lever.start))
         predicted = {part: [(item, detector.predict(item.image)) for item in cornell_items(data, ids[part])]
                      for part in ("val", "test")}
         entry = {"fold": fold, "weights": reranker.to_json()}
         for part, name in (("val", "validation"), ("test", "test")):
-            plain, reranked, checked = {}, {}, {}
+            right = {}  # image id -> {order: whether its top-1 passes}
             for item, prediction in predicted[part]:
-                def passes(index) -> bool:
-                    return bool(is_correct(prediction.grasps[index][None], item.grasps)[0])
+                firsts = top1s(prediction, item.image, reranker, nets, lever)
+                passing = is_correct(prediction.grasps[list(firsts.values())], item.grasps)
+                right[item.id] = dict(zip(firsts, passing.tolist()))
 
-                order = rerank(prediction, item.image.shape[:2], reranker)
-                plain[item.id] = passes(prediction.score_order()[0])
-                reranked[item.id] = passes(order[0])
-                checked[item.id] = passes(verified(prediction, item.image, verifier, order)[0]) \
-                    if verifier is not None else reranked[item.id]
-            entry[name] = {"images": len(plain), "plain": sum(plain.values()), "reranked": sum(reranked.values()),
-                           "verified": sum(checked.values()),
-                           "fixed": [i for i in plain if reranked[i] and not plain[i]],
-                           "broken": [i for i in plain if plain[i] and not reranked[i]],
-                           "verifier_fixed": [i for i in plain if checked[i] and not reranked[i]],
-                           "verifier_broken": [i for i in plain if reranked[i] and not checked[i]]}
+            entry[name] = part_counts(right, lever is not None)
         folds.append(entry)
-    return {"run": str(run), "folds": folds,
+    return {"run": str(run), "folds": folds, **({"lever": lever.describe()} if lever is not None else {}),
             **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
+
+
+def part_counts(right: dict[str, dict[str, bool]], levered: bool = False) -> dict:
+    """``measure_reranker``'s part from ``right``, image id -> {order (``top1s``'s): whether its
+    top-1 passes}: the correct count of each order, and the ids each order fixed and broke against
+    the one before it (re-ranked against plain, verified against re-ranked, lever against verified)."""
+    orders = ("plain", "reranked", "verified") + ("lever",) * levered
+    part = {"images": len(right), **{order: sum(r[order] for r in right.values()) for order in orders}}
+    for new, old, prefix in (("reranked", "plain", ""), ("verified", "reranked", "verifier_"),
+                             ("lever", "verified", "lever_"))[:len(orders) - 1]:
+        part[f"{prefix}fixed"] = [i for i, r in right.items() if r[new] and not r[old]]
+        part[f"{prefix}broken"] = [i for i, r in right.items() if r[old] and not r[new]]
+    return part
+
+
+def top1s(prediction, image: np.ndarray, reranker, nets: list, lever: VerifierLever | None = None) -> dict[str, int]:
+    """The top-1 candidate (an index of ``prediction``, a ``detector.Prediction``) of each order
+    ``measure_reranker`` pairs: ``plain`` (by score), ``reranked`` (``reranker``'s), ``verified``
+    (``nets[0]``'s pick among its ``PICK`` best, as ``predict`` runs it) and, with ``lever``,
+    ``lever`` (the mean of all of ``nets`` among its ``lever.pick`` best, plus ``lever.weight``
+    times the re-ranker's logit). Without nets both verified orders are the re-ranked one."""
+    order, logits = scored(prediction, image.shape[:2], reranker)
+    firsts = {"plain": int(prediction.score_order()[0]), "reranked": int(order[0])}
+    firsts["verified"] = int(verified(prediction, image, nets[:1], order)[0]) if nets else firsts["reranked"]
+    if lever is not None:
+        firsts["lever"] = int(verified(prediction, image, nets, order, lever.pick, logits, lever.weight)[0]) \
+            if nets else firsts["reranked"]
+    return firsts
 
 
 def reranker_total(parts: list[dict]) -> dict:
     """Folds' parts (``measure_reranker``'s) together: the counts, the sign test ``p`` of all
-    images fixed against all broken (``verifier_p``: the verifier's), and, per fold as cv's
-    summary gives it, the mean and std of the plain, re-ranked and verified top-1 and of the
-    changes (``change``: re-ranked minus plain; ``verifier_change``: verified minus re-ranked)."""
-    count = {key: sum(len(p[key]) for p in parts) for key in ("fixed", "broken", "verifier_fixed", "verifier_broken")}
-    top1 = {key: np.array([p[key] / p["images"] for p in parts]) for key in ("plain", "reranked", "verified")}
+    images fixed against all broken (``verifier_p``: the verifier's; ``lever_p``: the lever's,
+    where the parts have one), and, per fold as cv's summary gives it, the mean and std of the
+    plain, re-ranked, verified (and lever's) top-1 and of the changes (``change``: re-ranked minus
+    plain; ``verifier_change``: verified minus re-ranked; ``lever_change``: lever minus verified)."""
+    levered = all("lever" in p for p in parts)
+    names = ("plain", "reranked", "verified") + ("lever",) * levered
+    count = {key: sum(len(p[key]) for p in parts) for key in
+             ("fixed", "broken", "verifier_fixed", "verifier_broken") + ("lever_fixed", "lever_broken") * levered}
+    top1 = {key: np.array([p[key] / p["images"] for p in parts]) for key in names}
+    changes = [("change", "reranked", "plain"), ("verifier_change", "verified", "reranked")] \
+        + [("lever_change", "lever", "verified")] * levered
     return {"images": sum(p["images"] for p in parts), **{key: sum(p[key] for p in parts) for key in top1}, **count,
             "p": sign_test(count["fixed"], count["broken"]),
             "verifier_p": sign_test(count["verifier_fixed"], count["verifier_broken"]),
-            **{key: {"mean": float(v.mean()), "std": float(v.std())}
-               for key, v in (*((f"{name}_top1", v) for name, v in top1.items()),
-                              ("change", top1["reranked"] - top1["plain"]),
-                              ("verifier_change", top1["verified"] - top1["reranked"]))}}
+            **({"lever_p": sign_test(count["lever_fixed"], count["lever_broken"])} if levered else {}),
+            **{f"{name}_top1": {"mean": float(v.mean()), "std": float(v.std())} for name, v in top1.items()},
+            **{key: {"mean": float((top1[a] - top1[b]).mean()), "std": float((top1[a] - top1[b]).std())}
+               for key, a, b in changes}}
 
 
 def reranker_pooled(summaries: list[dict]) -> dict:
     """Several runs' ``measure_reranker`` summaries as one: every fold of every run in one
     ``reranker_total`` per part (e.g. a rule over two seeds' validation parts)."""
     folds = [f for s in summaries for f in s["folds"]]
+    levers = {s.get("lever") for s in summaries}
     return {"run": f"pooled over {len(summaries)} runs", "folds": folds,
+            **({"lever": levers.pop()} if len(levers) == 1 and None not in levers else {}),
             **{name: reranker_total([f[name] for f in folds]) for name in ("test", "validation")}}
 
 
@@ -450,4 +500,10 @@ def reranker_report(summary: dict, per_fold: bool = True) -> str:
                      f"{100 * t['verified_top1']['std']:.1f} %, change {100 * t['verifier_change']['mean']:+.1f} ± "
                      f"{100 * t['verifier_change']['std']:.1f} points against the re-ranked; "
                      f"{t['verifier_fixed']} fixed, {t['verifier_broken']} broken, sign test p = {t['verifier_p']:.2f}")
+        if "lever" in t:
+            lines.append(f"{name}, the lever ({summary.get('lever', 'mixed levers')}): {t['lever']} of {t['images']}, "
+                         f"top-1 {100 * t['lever_top1']['mean']:.1f} ± {100 * t['lever_top1']['std']:.1f} %, change "
+                         f"{100 * t['lever_change']['mean']:+.1f} ± {100 * t['lever_change']['std']:.1f} points "
+                         f"against the verified; {t['lever_fixed']} fixed, {t['lever_broken']} broken, "
+                         f"sign test p = {t['lever_p']:.2f}")
     return "\n".join(lines)

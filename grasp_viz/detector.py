@@ -295,7 +295,7 @@ class Detector:
             ranked = prediction.score_order()[:K] if self.reranker is None else \
                 rerank(prediction, image.shape[:2], self.reranker)
             if self.verifier is not None:
-                ranked = verified(prediction, image, self.verifier_net, ranked)
+                ranked = verified(prediction, image, [self.verifier_net], ranked)
             prediction = replace(prediction, ranked=ranked)
         return prediction
 

@@ -152,9 +152,16 @@ def fit_on(detector, items) -> Reranker | None:
     return fit(per_image, labels) if per_image else None
 
 
-def rerank(prediction, image_size: tuple[int, int], reranker: Reranker) -> np.ndarray:
+def scored(prediction, image_size: tuple[int, int], reranker: Reranker) -> tuple[np.ndarray, np.ndarray]:
     """``(K',)`` a ``detector.Prediction``'s ``K`` best candidates (``features``) ordered by the
-    re-ranker's logit, best first (ties: the plain order); ``Prediction.order`` puts the others
-    after them."""
+    re-ranker's logit, best first (ties: the plain order), and ``(K',)`` their logits in that
+    order; ``Prediction.order`` puts the others after them."""
     top, x = features(prediction, image_size)
-    return top[np.argsort(-reranker.logits(x), kind="stable")]
+    logits = reranker.logits(x)
+    order = np.argsort(-logits, kind="stable")
+    return top[order], logits[order]
+
+
+def rerank(prediction, image_size: tuple[int, int], reranker: Reranker) -> np.ndarray:
+    """``scored``'s order alone."""
+    return scored(prediction, image_size, reranker)[0]

@@ -13,7 +13,12 @@ training images only: boxes jittered around their labels and the detector's own 
 candidates there, each labelled by the benchmark's rule (``metric.is_correct``).
 
     net = fit_on(detector, items)                        # VerifierNet, stored in the checkpoint
-    order = verified(prediction, image, net, order)      # Detector.predict: Prediction.ranked
+    order = verified(prediction, image, [net], order)    # Detector.predict: Prediction.ranked
+
+A lever measured by ``grasp-viz cv-rerank --verifier-crops DIR --pick K --rerank-weight B`` (model
+card; not what ``predict`` runs): a second net fitted the same way but starting from a fit on the
+augmented crops' labels (``fit_crops``), the mean of the two nets' logits, plus ``B`` times the
+re-ranker's logit, picking among the ``K`` best.
 
 Patch frame: ``x`` along the box's opening direction ``u``, ``y`` along its jaw direction ``v``
 (``geometry``'s convention), ``SPAN`` image pixels resampled to ``PATCH`` patch pixels, the
@@ -32,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from grasp_viz.augment import OUT_SIZE, center_transform, warp_grasps, warp_image
 from grasp_viz.geometry import directions, normalize_angle
 from grasp_viz.metric import is_correct
 
@@ -40,6 +46,7 @@ SPAN = 96.0  # image pixels the patch covers: a box (median opening 32 px) and i
 PICK = 3  # the verifier reorders the best 3 (the right grasp is among them for ~97 %)
 FIT_CANDIDATES = 10  # the detector's best candidates per training image among the fitting boxes
 JITTERED = 100  # boxes jittered around the labels per training image
+CROP_JITTERED = 20  # boxes jittered around the labels per crop, for fit_crops (2,296 crops: 45,920 boxes)
 SHIFT_PX, TURN_DEG, LOG_SCALE = 25.0, 35.0, 0.3  # the jitter: uniform shift and turn, normal log-size
 EPOCHS, BATCH, LR, WEIGHT_DECAY = 10, 128, 2e-3, 1e-4
 
@@ -101,12 +108,13 @@ class VerifierNet(nn.Module):
         return self.head(self.blocks(x).mean((2, 3)))[:, 0]
 
 
-def fit(x: np.ndarray, y: np.ndarray, seed: int = 0) -> VerifierNet:
+def fit(x: np.ndarray, y: np.ndarray, seed: int = 0, start: dict | None = None) -> VerifierNet:
     """Train a ``VerifierNet`` on patches ``x (N, 4, PATCH, PATCH)`` and labels ``y (N,)`` bool:
     binary cross-entropy, AdamW with a one-cycle learning rate, ``EPOCHS`` passes, each batch
     flipped along either patch axis at random (a box mirrored, or turned by 180 deg, is the same
-    grasp of the mirrored or turned scene). Deterministic for a seed and a thread count; the
-    caller's random state is left as it was. Returns the net in eval mode, on the CPU."""
+    grasp of the mirrored or turned scene), from ``start`` (a net's state dict, ``fit_crops``'s)
+    or from random weights. Deterministic for a seed and a thread count; the caller's random
+    state is left as it was. Returns the net in eval mode, on the CPU."""
     if len(x) != len(y) or not len(x):
         raise ValueError(f"expected patches with one label each, got {len(x)} and {len(y)}")
     # channels-last: about 0.6x the time of a pass in the default layout (max pooling, mostly)
@@ -114,7 +122,10 @@ def fit(x: np.ndarray, y: np.ndarray, seed: int = 0) -> VerifierNet:
     y = torch.from_numpy(np.asarray(y, np.float32))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        net = VerifierNet().to(memory_format=torch.channels_last)
+        net = VerifierNet()
+        if start is not None:
+            net.load_state_dict(start)
+        net = net.to(memory_format=torch.channels_last)
         optimizer = torch.optim.AdamW(net.parameters(), LR, weight_decay=WEIGHT_DECAY)
         per_epoch = math.ceil(len(x) / BATCH)
         schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, LR, total_steps=EPOCHS * per_epoch)
@@ -133,10 +144,10 @@ def fit(x: np.ndarray, y: np.ndarray, seed: int = 0) -> VerifierNet:
     return net.eval()
 
 
-def fit_on(detector, items, seed: int = 0) -> VerifierNet | None:
-    """A verifier for ``detector`` (a ``detector.Detector``), fitted on ``items`` (``data.Item``:
-    images and their GTs): per image, ``JITTERED`` boxes jittered around its GTs and the
-    detector's ``FIT_CANDIDATES`` best on its centre crop, labelled by the benchmark's rule
+def fitting_set(detector, items, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """What ``fit_on`` fits on, ``(N, 4, PATCH, PATCH)`` patches and ``(N,)`` labels: per item
+    (``data.Item``: an image and its GTs), ``JITTERED`` boxes jittered around its GTs and
+    ``detector``'s ``FIT_CANDIDATES`` best on its centre crop, labelled by the benchmark's rule
     against its GTs; ``None`` without an item that has a GT."""
     rng = np.random.default_rng(seed)
     x, y = [], []
@@ -148,19 +159,58 @@ def fit_on(detector, items, seed: int = 0) -> VerifierNet | None:
                                 prediction.grasps[prediction.score_order()[:FIT_CANDIDATES]]])
         x.append(patches(item.image, boxes))
         y.append(is_correct(boxes, item.grasps))
+    return (np.concatenate(x), np.concatenate(y)) if x else None
+
+
+def fit_on(detector, items, seed: int = 0, start: dict | None = None) -> VerifierNet | None:
+    """A verifier for ``detector`` (a ``detector.Detector``) fitted on ``items``' fitting set
+    (``fitting_set``), from ``start`` or random weights; ``None`` without an item that has a GT."""
+    fitting = fitting_set(detector, items, seed)
+    return fit(*fitting, seed, start) if fitting is not None else None
+
+
+def at_cornell_scale(item) -> tuple[np.ndarray, np.ndarray]:
+    """A crop (``crops.crop_items``'s ``data.Item``, ``scale`` 1 / 0.7) as training sees it: the
+    ``(320, 320, 3)`` image (``augment.center_transform``: 224 px resized to 320) and all its
+    labels ``(N, 5)`` moved with it (x, y, w and h scaled; theta as it was)."""
+    matrix = center_transform(item.image.shape[:2], OUT_SIZE, item.scale)
+    return warp_image(item.image, matrix, OUT_SIZE), warp_grasps(item.grasps, matrix)
+
+
+def fit_crops(crops, seed: int = 0) -> VerifierNet | None:
+    """A start for ``fit_on``, fitted on ``crops`` (``crops.crop_items``) at Cornell's pixel size
+    (``at_cornell_scale``): ``CROP_JITTERED`` boxes jittered around each crop's labels, labelled
+    by the benchmark's rule against them (no detector's candidates: the start is shared by every
+    detector); ``None`` without a crop that has a label. Why: 72-120 training images are few for a
+    net that must judge boxes on objects it has not seen; the crops are 604 other Cornell images."""
+    rng = np.random.default_rng(seed)
+    x, y = [], []
+    for item in crops:
+        if not len(item.grasps):
+            continue
+        image, gts = at_cornell_scale(item)
+        boxes = jitter(gts, CROP_JITTERED, rng)
+        x.append(patches(image, boxes))
+        y.append(is_correct(boxes, gts))
     return fit(np.concatenate(x), np.concatenate(y), seed) if x else None
 
 
 @torch.inference_mode()
-def verified(prediction, image: np.ndarray, net: nn.Module, order: np.ndarray) -> np.ndarray:
+def verified(prediction, image: np.ndarray, nets, order: np.ndarray, pick: int = PICK,
+             prior: np.ndarray | None = None, weight: float = 0.0) -> np.ndarray:
     """``order`` (candidate indices of a ``detector.Prediction``, best first) with its first
-    ``PICK`` sorted by ``net``'s logit, best first (ties keep ``order``); the rest as they were.
-    ``net``: a ``VerifierNet`` or its inference copy (``Detector.verifier_net``)."""
-    head = np.asarray(order[:PICK])
+    ``pick`` sorted by the mean of ``nets``' logits, best first (ties keep ``order``); the rest as
+    they were. ``nets``: ``VerifierNet``s or their inference copies (``Detector.verifier_net``).
+    ``prior``: scores of ``order``'s first candidates (the re-ranker's logits, ``rerank.scored``),
+    added times ``weight`` to the nets' mean; ``predict`` runs one net, ``PICK`` and no prior."""
+    head = np.asarray(order[:pick])
     if len(head) < 2:
         return np.asarray(order)
-    logits = net(torch.from_numpy(patches(image, prediction.grasps[head]))).numpy()
-    return np.concatenate([head[np.argsort(-logits, kind="stable")], order[PICK:]])
+    x = torch.from_numpy(patches(image, prediction.grasps[head]))
+    logits = np.mean([net(x).numpy() for net in nets], axis=0)
+    if weight:
+        logits = logits + weight * np.asarray(prior[:len(head)], np.float64)
+    return np.concatenate([head[np.argsort(-logits, kind="stable")], order[pick:]])
 
 
 def from_state(state, where) -> VerifierNet:

@@ -4,6 +4,8 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -11,13 +13,14 @@ from grasp_viz.causes import CAUSES
 from grasp_viz.cornell import open_cornell
 from grasp_viz.cli import main
 from grasp_viz.compare import sign_test
-from grasp_viz.crossval import (cross_validate, held_out, pair_folds, pairs_report, pooled, read_summary,
-                                report, reranker_pooled, reranker_total)
+from grasp_viz.crossval import (VerifierLever, cross_validate, held_out, pair_folds, pairs_report, part_counts,
+                                pooled, read_summary, report, reranker_pooled, reranker_total, top1s)
 from grasp_viz.data import cornell_items, image_hash
-from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector
+from grasp_viz.detector import DEFAULT_CHECKPOINT, Detector, Prediction
 from grasp_viz.evaluate import evaluate_items
 from grasp_viz.loss import fcgn_loss
 from grasp_viz.paths import DEMO_ROOT
+from grasp_viz.rerank import FEATURES, Reranker
 from grasp_viz.train import TrainConfig, split_ids
 
 
@@ -443,6 +446,86 @@ def test_the_reranker_and_verifier_are_measured_per_fold_against_the_plain_top1(
     assert pooled["p"] == sign_test(2 * tested["fixed"], 2 * tested["broken"])
     assert main(["cv-rerank", str(tmp_path), "--dataset", str(DEMO_ROOT)]) == 2
     assert "holds no fold<F>/last.pt" in capsys.readouterr().err
+    # a lever of the verifier's pick, paired with the verified top-1 on the same fits: with
+    # --pick 1 the verifier has nothing to pick from, so the lever's top-1 is the re-ranked one,
+    # whatever its second net (here started from a fit on two crops) and the re-ranker's weight
+    crops = tmp_path / "crops"
+    (crops / "Images").mkdir(parents=True)
+    (crops / "Annotations").mkdir()
+    for n, image in enumerate(cornell_items(data, data.ids[:2])):
+        small = cv2.resize(image.image, (224, 224))[..., ::-1]  # BGR for cv2
+        cv2.imwrite(str(crops / "Images" / f"pcd0{n}r_preprocessed_1.png"), small)
+        (crops / "Annotations" / f"pcd0{n}r_preprocessed_1.txt").write_text("10 90 100 130 115\n4 20 30 50 40\n")
+    assert main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT), "--pick", "1",
+                 "--rerank-weight", "0.5", "--verifier-crops", str(crops)]) == 0
+    printed, levered = capsys.readouterr().out, json.loads((tmp_path / "cv" / "rerank.json").read_text())
+    lever = ("the mean of the verifier and one started from the crops' fit, among the 1 best, "
+             "plus 0.5 x the re-ranker's logit")
+    assert levered["lever"] == lever
+    for fold, before in zip(levered["folds"], summary["folds"]):
+        for part in ("test", "validation"):
+            p = fold[part]
+            assert {k: p[k] for k in before[part]} == before[part]  # the shipped rule's counts as without a lever
+            assert p["lever"] == p["reranked"]
+            assert p["lever"] - p["verified"] == len(p["lever_fixed"]) - len(p["lever_broken"])
+            assert (p["lever_fixed"], p["lever_broken"]) == (p["verifier_broken"], p["verifier_fixed"])
+    t = levered["test"]
+    assert t["lever_p"] == sign_test(t["lever_fixed"], t["lever_broken"])
+    assert (f"test, the lever ({lever}): {t['lever']} of 12, top-1 {100 * t['lever_top1']['mean']:.1f} ± "
+            f"{100 * t['lever_top1']['std']:.1f} %") in printed
+    # --pick 3 alone (the shipped pick, one net, no weight): the lever is the verified top-1 itself
+    assert main(["cv-rerank", str(tmp_path / "cv"), str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT),
+                 "--pick", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert "pooled over 2 runs:" in printed and "the lever (the verifier, among the 3 best): " in printed
+    shipped = json.loads((tmp_path / "cv" / "rerank.json").read_text())
+    for fold in shipped["folds"]:
+        assert all(fold[part]["lever"] == fold[part]["verified"] and not fold[part]["lever_fixed"]
+                   and not fold[part]["lever_broken"] for part in ("test", "validation"))
+    for bad, message in ((["--pick", "0"], "expected a whole number of at least 1, got '0'"),
+                         (["--rerank-weight", "nan"], "expected a finite number, got 'nan'")):
+        with pytest.raises(SystemExit):
+            main(["cv-rerank", str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT), *bad])
+        assert message in capsys.readouterr().err
+
+
+def test_each_order_cv_rerank_pairs_takes_its_top1_as_its_rule_says():
+    # 12 candidates by score 0..11, boxes 10, 30, 20, 40, 50, 60 ... px wide; a re-ranker that keeps
+    # the plain order (its one weight: -1 on the rank) and a stand-in net that likes wide boxes
+    widths = [10, 30, 20, 40, 50] + list(range(60, 130, 10))
+    grasps = np.array([[128.0, 128.0, w, 10.0, 0.0] for w in widths])
+    prediction = Prediction(grasps, np.linspace(0.9, 0.3, 12), grasps, np.zeros((12, 5)), np.ones(12, bool), (1, 1))
+    weights = np.zeros(len(FEATURES))
+    weights[FEATURES.index("rank")] = -1.0
+    reranker = Reranker(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), weights)
+    ramp = np.zeros((256, 256, 3), np.uint8)
+
+    def widest(x):
+        return x[:, 3].mean((1, 2))
+
+    def narrowest(x):
+        return -widest(x)
+
+    assert top1s(prediction, ramp, reranker, [widest]) == {"plain": 0, "reranked": 0, "verified": 1}  # the widest of 3
+    assert top1s(prediction, ramp, reranker, []) == {"plain": 0, "reranked": 0, "verified": 0}  # no net: re-ranked
+    assert top1s(prediction, ramp, reranker, [widest], VerifierLever(pick=5))["lever"] == 4  # the widest of 5
+    assert top1s(prediction, ramp, reranker, [widest], VerifierLever(pick=1))["lever"] == 0  # nothing to pick
+    # the re-ranker's logits (-rank: 0, -1, -2 ...) at weight 1 outweigh the net's differences (under 0.05) ...
+    assert top1s(prediction, ramp, reranker, [widest], VerifierLever(pick=5, weight=1.0))["lever"] == 0
+    # ... and two nets that cancel keep the order; the lever's other nets never change "verified"
+    both = top1s(prediction, ramp, reranker, [widest, narrowest], VerifierLever(pick=5))
+    assert both == {"plain": 0, "reranked": 0, "verified": 1, "lever": 0}
+
+
+def test_a_parts_counts_pair_each_order_with_the_one_before_it():
+    right = {"a": dict(plain=False, reranked=True, verified=True, lever=False),
+             "b": dict(plain=True, reranked=False, verified=True, lever=True),
+             "c": dict(plain=True, reranked=True, verified=False, lever=True)}
+    part = part_counts(right, levered=True)
+    assert part == {"images": 3, "plain": 2, "reranked": 2, "verified": 2, "lever": 2,
+                    "fixed": ["a"], "broken": ["b"], "verifier_fixed": ["b"], "verifier_broken": ["c"],
+                    "lever_fixed": ["c"], "lever_broken": ["a"]}
+    assert "lever" not in part_counts(right) and "lever_fixed" not in part_counts(right)
 
 
 def test_folds_add_up_per_image_and_average_per_fold():

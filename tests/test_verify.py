@@ -5,8 +5,9 @@ import torch
 from grasp_viz.detector import Prediction
 from grasp_viz.metric import is_correct
 from grasp_viz.network import fused
-from grasp_viz.verify import (PATCH, PICK, SHIFT_PX, TURN_DEG, VerifierNet, fit, from_state, jitter, patches,
-                              verified)
+from grasp_viz.data import Item
+from grasp_viz.verify import (CROP_JITTERED, PATCH, PICK, SHIFT_PX, TURN_DEG, VerifierNet, at_cornell_scale, fit,
+                              fit_crops, from_state, jitter, patches, verified)
 
 
 def ramps() -> np.ndarray:
@@ -92,11 +93,70 @@ def test_the_verifier_reorders_the_best_three_and_leaves_the_rest():
 
     order = np.array([0, 1, 2, 3, 4])
     assert PICK == 3
-    assert verified(prediction, ramps(), widest, order).tolist() == [1, 2, 0, 3, 4]
-    assert verified(prediction, ramps(), widest, np.array([2, 4, 0, 1])).tolist() == [4, 2, 0, 1]
-    assert verified(prediction, ramps(), widest, np.array([3])).tolist() == [3]  # one: nothing to pick
+    assert verified(prediction, ramps(), [widest], order).tolist() == [1, 2, 0, 3, 4]
+    assert verified(prediction, ramps(), [widest], np.array([2, 4, 0, 1])).tolist() == [4, 2, 0, 1]
+    assert verified(prediction, ramps(), [widest], np.array([3])).tolist() == [3]  # one: nothing to pick
     same = lambda x: torch.zeros(len(x))  # ties keep the order  # noqa: E731
-    assert verified(prediction, ramps(), same, order).tolist() == order.tolist()
+    assert verified(prediction, ramps(), [same], order).tolist() == order.tolist()
+    # the lever's variants (cv-rerank --pick, --verifier-crops, --rerank-weight): among the 5 best ...
+    assert verified(prediction, ramps(), [widest], order, pick=5).tolist() == [4, 3, 1, 2, 0]
+    # ... the mean of two nets' logits: widest and its opposite cancel, so the order stays ...
+    narrowest = lambda x: -widest(x)  # noqa: E731
+    assert verified(prediction, ramps(), [widest, narrowest], order, pick=5).tolist() == order.tolist()
+    # ... and the prior (the re-ranker's logits of the order's first), times its weight, decides
+    prior = np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+    assert verified(prediction, ramps(), [widest, narrowest], order, 5, prior, 2.0).tolist() == [2, 0, 1, 3, 4]
+    assert verified(prediction, ramps(), [widest, narrowest], order, 5, prior, 0.0).tolist() == order.tolist()
+    # the prior weighs as much as the nets' logits do: a prior of 1 on candidate 0 at a weight just
+    # over the gap between widest's logits for candidates 1 and 0 puts 0 first, just under it not
+    spread = widest(torch.from_numpy(patches(ramps(), grasps[[0, 1]]))).numpy()
+    gap = float(spread[1] - spread[0])
+    assert verified(prediction, ramps(), [widest], order, 3, np.array([1.0, 0, 0]), 1.01 * gap).tolist()[0] == 0
+    assert verified(prediction, ramps(), [widest], order, 3, np.array([1.0, 0, 0]), 0.99 * gap).tolist()[0] == 1
+
+
+def test_a_fit_from_a_start_begins_at_its_weights_and_leaves_them_as_they_were():
+    rng = np.random.default_rng(1)
+    x = rng.normal(0, 0.1, (256, 4, PATCH, PATCH)).astype(np.float32)
+    y = rng.random(256) < 0.5
+    x[y, 3, 20:28, 12:36] += 0.5
+    start = fit(x, y, seed=5).state_dict()
+    kept = {k: v.clone() for k, v in start.items()}
+    scratch, started = fit(x, y, seed=2).state_dict(), fit(x, y, seed=2, start=start).state_dict()
+    assert all(torch.equal(v, kept[k]) for k, v in start.items())  # the start is read, not trained in place
+    again = fit(x, y, seed=2, start=start).state_dict()
+    assert all(torch.equal(v, again[k]) for k, v in started.items())  # deterministic
+    # a second fit from the start ends nearer to it than a fit from random weights does
+    key = "blocks.0.0.weight"
+    assert (started[key] - start[key]).norm() < 0.5 * (scratch[key] - start[key]).norm()
+
+
+def test_a_crop_is_brought_to_cornells_pixels_as_training_brings_it():
+    # a 224 crop at scale 1 / 0.7 is the whole 320 network input: crop pixel centre 70 -> 100.21
+    # ((70 + 0.5) / 0.7 - 0.5: pixel centres at +0.5), sizes by 1 / 0.7, angles as they were
+    image = np.zeros((224, 224, 3), np.uint8)
+    image[30:41, 60:81] = 255  # rows 30-40, columns 60-80: centre (70, 35)
+    item = Item("c", image, np.array([[70.0, 35.0, 14.0, 7.0, 30.0]]), 1 / 0.7)
+    big, gts = at_cornell_scale(item)
+    assert big.shape == (320, 320, 3)
+    np.testing.assert_allclose(gts, [[70.5 / 0.7 - 0.5, 35.5 / 0.7 - 0.5, 20.0, 10.0, 30.0]], atol=1e-9)
+    rows, cols = np.nonzero(big[..., 0] > 127)
+    assert (cols.min() + cols.max()) / 2 == pytest.approx(gts[0, 0], abs=0.75)
+    assert (rows.min() + rows.max()) / 2 == pytest.approx(gts[0, 1], abs=0.75)
+    assert cols.max() - cols.min() + 1 == pytest.approx(21 / 0.7, abs=1.5)  # 30 px wide, not 21
+
+
+def test_the_crops_start_is_fitted_on_boxes_jittered_around_each_crops_labels():
+    rng = np.random.default_rng(2)
+    crops = [Item(f"c{i}", rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+                  np.array([[112.0, 112.0, 40.0, 20.0, 10.0 * i]]), 1 / 0.7) for i in range(3)]
+    bare = Item("none", crops[0].image, np.zeros((0, 5)), 1 / 0.7)
+    net = fit_crops(crops + [bare], seed=4)
+    again = fit_crops(crops, seed=4)
+    assert isinstance(net, VerifierNet) and not net.training
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in net.state_dict().items())  # the bare crop adds nothing
+    assert fit_crops([bare]) is None
+    assert CROP_JITTERED == 20
 
 
 def test_a_stored_verifier_loads_and_a_bad_one_is_refused_naming_the_file():

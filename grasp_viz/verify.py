@@ -162,11 +162,11 @@ def fitting_set(detector, items, seed: int = 0) -> tuple[np.ndarray, np.ndarray]
     return (np.concatenate(x), np.concatenate(y)) if x else None
 
 
-def fit_on(detector, items, seed: int = 0, start: dict | None = None) -> VerifierNet | None:
+def fit_on(detector, items, seed: int = 0) -> VerifierNet | None:
     """A verifier for ``detector`` (a ``detector.Detector``) fitted on ``items``' fitting set
-    (``fitting_set``), from ``start`` or random weights; ``None`` without an item that has a GT."""
+    (``fitting_set``); ``None`` without an item that has a GT."""
     fitting = fitting_set(detector, items, seed)
-    return fit(*fitting, seed, start) if fitting is not None else None
+    return fit(*fitting, seed) if fitting is not None else None
 
 
 def at_cornell_scale(item) -> tuple[np.ndarray, np.ndarray]:
@@ -178,11 +178,12 @@ def at_cornell_scale(item) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_crops(crops, seed: int = 0) -> VerifierNet | None:
-    """A start for ``fit_on``, fitted on ``crops`` (``crops.crop_items``) at Cornell's pixel size
-    (``at_cornell_scale``): ``CROP_JITTERED`` boxes jittered around each crop's labels, labelled
-    by the benchmark's rule against them (no detector's candidates: the start is shared by every
-    detector); ``None`` without a crop that has a label. Why: 72-120 training images are few for a
-    net that must judge boxes on objects it has not seen; the crops are 604 other Cornell images."""
+    """A start for ``fit`` (``start=``; ``grasp-viz cv-rerank --verifier-crops``), fitted on
+    ``crops`` (``crops.crop_items``) at Cornell's pixel size (``at_cornell_scale``):
+    ``CROP_JITTERED`` boxes jittered around each crop's labels, labelled by the benchmark's rule
+    against them (no detector's candidates: the start is shared by every detector); ``None``
+    without a crop that has a label. Why: 72-120 training images are few for a net that must
+    judge boxes on objects it has not seen; the crops are 604 other Cornell images."""
     rng = np.random.default_rng(seed)
     x, y = [], []
     for item in crops:

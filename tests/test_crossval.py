@@ -434,9 +434,16 @@ def test_the_reranker_and_verifier_are_measured_per_fold_against_the_plain_top1(
     assert f"sign test p = {tested['p']:.2f}" in printed
     assert (f"test, the verifier: top-1 {100 * tested['verified_top1']['mean']:.1f} ± "
             f"{100 * tested['verified_top1']['std']:.1f} %") in printed
-    # two runs (here the same one twice): each reported, then every fold of both pooled
-    assert main(["cv-rerank", str(tmp_path / "cv"), str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT)]) == 0
+    # two runs (here the same one twice): each reported, then every fold of both pooled; --pick 3
+    # alone (the shipped pick, one net, no weight) is a lever that is the verified top-1 itself
+    assert main(["cv-rerank", str(tmp_path / "cv"), str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT),
+                 "--pick", "3"]) == 0
     printed = capsys.readouterr().out
+    assert "the lever (the verifier, among the 3 best): " in printed.split("pooled over 2 runs:")[1]
+    shipped = json.loads((tmp_path / "cv" / "rerank.json").read_text())
+    for fold in shipped["folds"]:
+        assert all(fold[part]["lever"] == fold[part]["verified"] and not fold[part]["lever_fixed"]
+                   and not fold[part]["lever_broken"] for part in ("test", "validation"))
     assert printed.count(f"{tmp_path / 'cv'}:\n") == 2
     assert "pooled over 2 runs:\nplain -> re-ranked -> verified; fixed and broken: re-ranked against plain\ntest, 4 folds: " in printed
     assert (f"validation, 4 folds: top-1 {100 * summary['validation']['plain_top1']['mean']:.1f} -> "
@@ -473,15 +480,6 @@ def test_the_reranker_and_verifier_are_measured_per_fold_against_the_plain_top1(
     assert t["lever_p"] == sign_test(t["lever_fixed"], t["lever_broken"])
     assert (f"test, the lever ({lever}): {t['lever']} of 12, top-1 {100 * t['lever_top1']['mean']:.1f} ± "
             f"{100 * t['lever_top1']['std']:.1f} %") in printed
-    # --pick 3 alone (the shipped pick, one net, no weight): the lever is the verified top-1 itself
-    assert main(["cv-rerank", str(tmp_path / "cv"), str(tmp_path / "cv"), "--dataset", str(DEMO_ROOT),
-                 "--pick", "3"]) == 0
-    printed = capsys.readouterr().out
-    assert "pooled over 2 runs:" in printed and "the lever (the verifier, among the 3 best): " in printed
-    shipped = json.loads((tmp_path / "cv" / "rerank.json").read_text())
-    for fold in shipped["folds"]:
-        assert all(fold[part]["lever"] == fold[part]["verified"] and not fold[part]["lever_fixed"]
-                   and not fold[part]["lever_broken"] for part in ("test", "validation"))
     for bad, message in ((["--pick", "0"], "expected a whole number of at least 1, got '0'"),
                          (["--rerank-weight", "nan"], "expected a finite number, got 'nan'")):
         with pytest.raises(SystemExit):

@@ -177,13 +177,11 @@ def at_cornell_scale(item) -> tuple[np.ndarray, np.ndarray]:
     return warp_image(item.image, matrix, OUT_SIZE), warp_grasps(item.grasps, matrix)
 
 
-def fit_crops(crops, seed: int = 0) -> VerifierNet | None:
-    """A start for ``fit`` (``start=``; ``grasp-viz cv-rerank --verifier-crops``), fitted on
-    ``crops`` (``crops.crop_items``) at Cornell's pixel size (``at_cornell_scale``):
-    ``CROP_JITTERED`` boxes jittered around each crop's labels, labelled by the benchmark's rule
-    against them (no detector's candidates: the start is shared by every detector); ``None``
-    without a crop that has a label. Why: 72-120 training images are few for a net that must
-    judge boxes on objects it has not seen; the crops are 604 other Cornell images."""
+def crop_fitting_set(crops, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """What ``fit_crops`` fits on, as ``fitting_set`` for ``fit_on``: per crop (``crops.crop_items``)
+    at Cornell's pixel size (``at_cornell_scale``), ``CROP_JITTERED`` boxes jittered around its
+    labels, labelled by the benchmark's rule against them (no detector's candidates: the start is
+    shared by every detector); ``None`` without a crop that has a label."""
     rng = np.random.default_rng(seed)
     x, y = [], []
     for item in crops:
@@ -193,7 +191,16 @@ def fit_crops(crops, seed: int = 0) -> VerifierNet | None:
         boxes = jitter(gts, CROP_JITTERED, rng)
         x.append(patches(image, boxes))
         y.append(is_correct(boxes, gts))
-    return fit(np.concatenate(x), np.concatenate(y), seed) if x else None
+    return (np.concatenate(x), np.concatenate(y)) if x else None
+
+
+def fit_crops(crops, seed: int = 0) -> VerifierNet | None:
+    """A start for ``fit`` (``start=``; ``grasp-viz cv-rerank --verifier-crops``), fitted on the
+    crops' fitting set (``crop_fitting_set``); ``None`` without a crop that has a label. Why: 72-120
+    training images are few for a net that must judge boxes on objects it has not seen; the crops
+    are 604 other Cornell images."""
+    fitting = crop_fitting_set(crops, seed)
+    return fit(*fitting, seed) if fitting is not None else None
 
 
 @torch.inference_mode()

@@ -6,8 +6,8 @@ from grasp_viz.detector import Prediction
 from grasp_viz.metric import is_correct
 from grasp_viz.network import fused
 from grasp_viz.data import Item
-from grasp_viz.verify import (CROP_JITTERED, PATCH, PICK, SHIFT_PX, TURN_DEG, VerifierNet, at_cornell_scale, fit,
-                              fit_crops, from_state, jitter, patches, verified)
+from grasp_viz.verify import (CROP_JITTERED, PATCH, PICK, SHIFT_PX, TURN_DEG, VerifierNet, at_cornell_scale,
+                              crop_fitting_set, fit, fit_crops, from_state, jitter, patches, verified)
 
 
 def ramps() -> np.ndarray:
@@ -151,12 +151,18 @@ def test_the_crops_start_is_fitted_on_boxes_jittered_around_each_crops_labels():
     crops = [Item(f"c{i}", rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
                   np.array([[112.0, 112.0, 40.0, 20.0, 10.0 * i]]), 1 / 0.7) for i in range(3)]
     bare = Item("none", crops[0].image, np.zeros((0, 5)), 1 / 0.7)
-    net = fit_crops(crops + [bare], seed=4)
-    again = fit_crops(crops, seed=4)
+    x, y = crop_fitting_set(crops + [bare], seed=4)
+    assert x.shape == (3 * CROP_JITTERED, 4, PATCH, PATCH) and y.shape == (3 * CROP_JITTERED,)
+    assert 0.15 < y.mean() < 0.6  # jittered around a lone label: some pass the rule, most not
+    # the boxes are drawn at Cornell's pixel size: a 40 x 20 label is 57 x 29 px there, 28.6 x 14.3
+    # patch pixels (2 image px each), about 408 of them (408 * exp(N(0, 0.3))^2 at the median), not
+    # the 200 of the crop's own 40 x 20 px
+    drawn = (x[:, 3] > 0).sum((1, 2))
+    assert 300 < np.median(drawn) < 550, np.median(drawn)
+    net, again = fit_crops(crops + [bare], seed=4), fit(x, y, seed=4)
     assert isinstance(net, VerifierNet) and not net.training
-    assert all(torch.equal(v, again.state_dict()[k]) for k, v in net.state_dict().items())  # the bare crop adds nothing
-    assert fit_crops([bare]) is None
-    assert CROP_JITTERED == 20
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in net.state_dict().items())  # fit on that set
+    assert fit_crops([bare]) is None and crop_fitting_set([bare]) is None
 
 
 def test_a_stored_verifier_loads_and_a_bad_one_is_refused_naming_the_file():
